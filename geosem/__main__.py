@@ -1,0 +1,5 @@
+import sys
+
+from geosem.cli import main
+
+sys.exit(main())

@@ -1,0 +1,72 @@
+"""The ``geosem`` command line.
+
+Each subcommand lives in its own module exposing ``HELP`` (one line), ``add_arguments(parser)``
+and ``run(args) -> int``. Only modules that are present are listed, so ``geosem --help`` shows
+only subcommands that work. ``TORCH_DEVICE_BACKEND_AUTOLOAD=0`` is set before anything can
+import torch (see ``devices``).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("TORCH_DEVICE_BACKEND_AUTOLOAD", "0")
+
+import argparse  # noqa: E402
+import importlib  # noqa: E402
+import importlib.util  # noqa: E402
+import sys  # noqa: E402
+
+# subcommand -> module; listed in the order users meet them
+COMMANDS = {
+    "env": "devices.cli_env",
+    "synth": "geosem.data.synth.cli",
+    "check-data": "geosem.data.check",
+    "targets": "geosem.teachers.cli",
+    "train": "geosem.train.cli_train",
+    "eval": "geosem.train.cli_eval",
+    "bench": "geosem.train.cli_bench",
+    "demo": "geosem.train.demo",
+}
+
+
+def _available() -> dict[str, str]:
+    out = {}
+    for name, mod in COMMANDS.items():
+        try:
+            if importlib.util.find_spec(mod) is not None:
+                out[name] = mod
+        except ModuleNotFoundError:
+            continue
+    return out
+
+
+def build_parser() -> tuple[argparse.ArgumentParser, dict[str, object]]:
+    parser = argparse.ArgumentParser(
+        prog="geosem", description="GeoSem-BEV: satellite-ground localization training harness."
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    modules: dict[str, object] = {}
+    for name, modname in _available().items():
+        mod = importlib.import_module(modname)
+        p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
+        mod.add_arguments(p)
+        modules[name] = mod
+    return parser, modules
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser, modules = build_parser()
+    args = parser.parse_args(argv)
+    if not args.command:
+        parser.print_help()
+        return 2
+    try:
+        return int(modules[args.command].run(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,145 @@
+"""Typed experiment configuration: defaults live next to the code, YAML files only override.
+
+A config is the structured :class:`Config` (sections ``run``, ``data``, ``model``, ``loss``,
+``train``, ``eval``) merged with a YAML file (which may name a ``base:`` YAML file it extends,
+relative to itself) and ``key=value`` overrides. A mistyped key fails at start-up with the
+list of valid keys at that level.
+"""
+
+from __future__ import annotations
+
+import subprocess
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import ConfigAttributeError, ConfigKeyError, ValidationError
+
+from geosem.data.config import DataConfig
+from geosem.losses.config import LossConfig
+from geosem.models.config import ModelConfig
+from geosem.train.config import EvalConfig, TrainConfig
+
+
+@dataclass
+class RunConfig:
+    name: str = "run"  # run name, used for the run directory
+    out_dir: str = "runs"  # parent folder of run directories
+    seed: int = 0  # seeds python, numpy, torch and the device RNGs
+    device: str = "auto"  # auto | npu | cuda | cpu (with an index: npu:3)
+    deterministic: bool = False  # deterministic kernels; also exports HCCL_DETERMINISTIC=true
+
+
+@dataclass
+class Config:
+    run: RunConfig = field(default_factory=RunConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+
+class ConfigError(ValueError):
+    """A config file or override that does not fit the typed defaults."""
+
+
+def _valid_keys(node: Any, dotted: str) -> list[str]:
+    parts = [p for p in dotted.split(".")[:-1] if p]
+    for p in parts:
+        if not isinstance(node, DictConfig) or p not in node:
+            break
+        node = node[p]
+    return sorted(node.keys()) if isinstance(node, DictConfig) else []
+
+
+def _merge(base: DictConfig, other: Any, source: str) -> DictConfig:
+    try:
+        return OmegaConf.merge(base, other)
+    except (ConfigKeyError, ConfigAttributeError) as e:
+        key = getattr(e, "full_key", None) or str(e)
+        valid = _valid_keys(base, key)
+        raise ConfigError(f"{source}: unknown key '{key}'; valid keys here: {', '.join(valid)}") from e
+    except ValidationError as e:
+        key = getattr(e, "full_key", "?")
+        raise ConfigError(f"{source}: bad value for '{key}': {e.msg}") from e
+
+
+def _read_yaml(path: Path, seen: tuple[Path, ...] = ()) -> list[tuple[DictConfig, str]]:
+    """The YAML chain ``[base..., path]`` as (config, source) pairs."""
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    if path.resolve() in seen:
+        raise ConfigError(f"{path}: circular 'base:' chain")
+    try:
+        node = OmegaConf.load(path)
+    except Exception as e:  # yaml syntax errors carry the line number in their text
+        raise ConfigError(f"{path}: cannot parse YAML: {e}") from e
+    if not isinstance(node, DictConfig):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    chain: list[tuple[DictConfig, str]] = []
+    base = node.pop("base", None)
+    if base is not None:
+        chain = _read_yaml((path.parent / str(base)), seen + (path.resolve(),))
+    return chain + [(node, str(path))]
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> DictConfig:
+    """Typed defaults <- YAML chain <- ``key=value`` overrides; returns a read-only config."""
+    cfg = OmegaConf.structured(Config)
+    if path is not None:
+        for node, source in _read_yaml(Path(path)):
+            cfg = _merge(cfg, node, source)
+    for item in overrides or []:
+        if "=" not in item:
+            raise ConfigError(f"override '{item}': expected key=value")
+        key, _ = item.split("=", 1)
+        if OmegaConf.select(cfg, key, default="__missing__") == "__missing__":
+            raise ConfigError(
+                f"override '{item}': unknown key '{key}'; valid keys here: "
+                + ", ".join(_valid_keys(cfg, key))
+            )
+        cfg = _merge(cfg, OmegaConf.from_dotlist([item]), f"override '{item}'")
+    OmegaConf.resolve(cfg)
+    OmegaConf.set_readonly(cfg, True)
+    return cfg
+
+
+def git_revision(cwd: str | Path | None = None) -> str:
+    """``git describe --always --dirty`` of the source tree, or ``unknown``."""
+    cwd = cwd or Path(__file__).resolve().parent
+    try:
+        out = subprocess.run(
+            ["git", "describe", "--always", "--dirty", "--abbrev=12"],
+            cwd=cwd, capture_output=True, text=True, timeout=10,
+        )
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def save_resolved(cfg: DictConfig, run_dir: str | Path) -> Path:
+    """Write ``config.yaml`` (resolved) and ``git_revision.txt`` into ``run_dir``."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    path = run_dir / "config.yaml"
+    path.write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    (run_dir / "git_revision.txt").write_text(git_revision() + "\n")
+    return path
+
+
+def config_diff(a: DictConfig, b: DictConfig, prefix: str = "") -> list[str]:
+    """Lines ``key: a -> b`` for every leaf that differs between two configs."""
+    da = OmegaConf.to_container(a, resolve=True) if isinstance(a, DictConfig) else a
+    db = OmegaConf.to_container(b, resolve=True) if isinstance(b, DictConfig) else b
+    return _diff(da, db, prefix)
+
+
+def _diff(a: Any, b: Any, prefix: str) -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out: list[str] = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff(a.get(k, "<absent>"), b.get(k, "<absent>"), f"{prefix}{k}.")
+        return out
+    return [] if a == b else [f"{prefix.rstrip('.')}: {a!r} -> {b!r}"]

@@ -1,0 +1,1 @@
+"""Losses: base (VCE + InfoNCE), geometry, semantic and hard-negative terms."""

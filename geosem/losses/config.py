@@ -1,0 +1,23 @@
+"""Loss configuration (typed defaults; YAML overrides them)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class LossConfig:
+    beta: float = 100.0  # InfoNCE weight: 100 unknown orientation, 1 known
+    geometry: bool = True  # add L_geom (radial + height supervision)
+    semantic: bool = True  # add L_semantic (shared head CE + JS)
+    hard_negative: bool = True  # add L_HN (same-class hard negatives)
+    lambda_g: float = 1.0  # weight of L_geom
+    lambda_s: float = 1.0  # weight of L_semantic
+    lambda_h: float = 1.0  # weight of L_HN
+    vce_points: int = 10  # virtual points per axis for VCE
+    vce_extent_m: float = 2.5  # virtual points span [-extent, extent]^2
+    height_sigma_bins: float = 0.75  # Gaussian height target width (bins)
+    height_eps: float = 1.0e-8  # epsilon of the height loss
+    hn_topk: int = 32  # hard negatives per anchor
+    hn_radius_cells: int = 1  # excluded Chebyshev radius around the positive
+    hn_min_confidence: float = 0.5  # minimum class confidence of a candidate

@@ -1,0 +1,1 @@
+"""Models: encoders, lifting, radial / vertical heads, planar blocks, GS-FG^2."""

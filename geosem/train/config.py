@@ -1,0 +1,33 @@
+"""Training and evaluation configuration (typed defaults; YAML overrides them)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class TrainConfig:
+    global_batch: int = 24  # per-device batch x processes x accumulation
+    per_device_batch: int = 0  # 0 = global_batch / processes (accumulation 1)
+    epochs: int = 25  # epochs (ignored when max_steps > 0)
+    max_steps: int = 0  # optimizer steps; > 0 overrides epochs
+    lr: float = 1.0e-4  # Adam learning rate
+    weight_decay: float = 0.0  # Adam weight decay
+    log_every: int = 10  # steps between scalar logs
+    image_every: int = 200  # steps between TensorBoard images
+    ckpt_every: int = 500  # steps between checkpoints
+    keep_last: int = 3  # checkpoints kept besides the best
+    val_every: int = 0  # steps between validations; 0 = once per epoch
+    max_bad_steps: int = 20  # consecutive NaN/Inf steps before the run stops
+    mixed_precision: str = "bf16"  # bf16 feature region | no
+
+
+@dataclass
+class EvalConfig:
+    ransac_rounds: int = 20  # RANSAC rounds
+    ransac_matches: int = 8192  # matches drawn from P per round
+    ransac_hypotheses: int = 100  # minimal sets of 3 per round
+    ransac_threshold_m: float = 5.0  # soft inlier threshold
+    ransac_refine_iters: int = 4  # refinement passes on hard inliers
+    ransac_refine_threshold_m: float = 2.5  # hard inlier threshold for refinement
+    batch_size: int = 8  # evaluation batch per process
