@@ -29,6 +29,11 @@ ALL_RANK_VARS = (dist_mod.RANK_VARS + dist_mod.LOCAL_RANK_VARS + dist_mod.WORLD_
                  + dist_mod.LOCAL_WORLD_SIZE_VARS)
 
 
+@pytest.fixture(autouse=True)
+def _restore_hash_seed(monkeypatch):
+    monkeypatch.delenv("PYTHONHASHSEED", raising=False)  # seed_everything sets it; undone afterwards
+
+
 @pytest.fixture
 def clean_env(monkeypatch):
     for name in ALL_RANK_VARS:
