@@ -1,0 +1,83 @@
+"""Dense matching between satellite and ground descriptor fields (FG^2 style).
+
+Shapes: ``Ns`` satellite cells and ``Ng`` ground cells (flattened ``n x n`` grids, row-major),
+``D`` descriptor channels. Everything is FP32, batched and fixed-shape: invalid cells are
+masked with a large negative *finite* value (:data:`NEG`) so that no softmax ever sees a row
+of ``-inf`` (which would give NaN), and sampling uses the Gumbel-top-k trick instead of
+``multinomial`` so its output shape never depends on the data.
+"""
+
+from __future__ import annotations
+
+import torch
+
+NEG = -1.0e9  # "minus infinity" that stays finite (exp(NEG - max) == 0 in FP32)
+
+
+def match_scores(desc_sat: torch.Tensor, desc_grd: torch.Tensor, temperature: float = 0.1) -> torch.Tensor:
+    """Matching logits ``<d_s, d_g> / T``: ``[B, D, Ns]``, ``[B, D, Ng]`` -> ``[B, Ns, Ng]``."""
+    if desc_sat.dim() != 3 or desc_grd.dim() != 3 or desc_sat.shape[:2] != desc_grd.shape[:2]:
+        raise ValueError(
+            f"match_scores: expected desc_sat [B, D, Ns] and desc_grd [B, D, Ng] with the same B, D; "
+            f"got {tuple(desc_sat.shape)} and {tuple(desc_grd.shape)}"
+        )
+    return torch.einsum("bds,bdg->bsg", desc_sat, desc_grd) / temperature
+
+
+def dual_softmax(
+    logits: torch.Tensor,
+    valid_sat: torch.Tensor,
+    valid_grd: torch.Tensor,
+    dustbin: torch.Tensor,
+) -> torch.Tensor:
+    """FG^2 dual softmax with one dustbin row and column: ``[B, Ns, Ng]`` -> ``P [B, Ns, Ng]``.
+
+    The logits are augmented with a row and a column filled with the (learnable, scalar)
+    ``dustbin`` logit; cells with ``valid_* == False`` are masked (their rows / columns of
+    ``P`` are exactly 0); ``P = softmax over rows * softmax over columns`` of the augmented
+    matrix, with the dustbin row and column dropped.
+    """
+    b, ns, ng = logits.shape
+    db = torch.as_tensor(dustbin, dtype=logits.dtype, device=logits.device).reshape(1, 1, 1)
+    aug = torch.cat([logits, db.expand(b, ns, 1)], dim=2)
+    aug = torch.cat([aug, db.expand(b, 1, ng + 1)], dim=1)  # [B, Ns + 1, Ng + 1]
+    ones = torch.ones(b, 1, dtype=torch.bool, device=logits.device)
+    row_ok = torch.cat([valid_sat.reshape(b, ns).bool(), ones], dim=1)
+    col_ok = torch.cat([valid_grd.reshape(b, ng).bool(), ones], dim=1)
+    mask = row_ok[:, :, None] & col_ok[:, None, :]
+    aug = torch.where(mask, aug, torch.full_like(aug, NEG))
+    p = torch.softmax(aug, dim=2) * torch.softmax(aug, dim=1)
+    return p[:, :ns, :ng] * mask[:, :ns, :ng]
+
+
+def gumbel_topk(prob: torch.Tensor, num: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Indices ``[B, num]`` drawn without replacement from ``prob [B, M]`` (>= 0, any scale).
+
+    Exponential-race form of the Gumbel-top-k trick: the ``num`` largest ``p / E`` with
+    ``E ~ Exp(1)`` are a sample without replacement proportional to ``p``. Entries with
+    ``p == 0`` are only returned once every positive entry has been drawn.
+    """
+    b, m = prob.shape
+    if not 0 < num <= m:
+        raise ValueError(f"cannot draw {num} entries without replacement from {m}")
+    p = prob.detach()
+    e = torch.empty_like(p).exponential_(generator=generator)
+    keys = torch.where(p > 0, p / e, torch.full_like(p, -1.0))
+    return keys.topk(num, dim=1, sorted=False).indices
+
+
+def sample_correspondences(
+    P: torch.Tensor, num: int = 1024, generator: torch.Generator | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Draw ``num`` cell pairs without replacement with probability ``P [B, Ns, Ng]``.
+
+    Returns ``idx_s [B, num]``, ``idx_g [B, num]`` (flat cell indices) and ``weight [B, num]``,
+    the ``P`` value of each pair (differentiable w.r.t. ``P``). When a sample has fewer than
+    ``num`` non-zero entries the remaining draws are arbitrary zero-probability pairs whose
+    weight is exactly 0.
+    """
+    b, ns, ng = P.shape
+    flat = P.reshape(b, ns * ng)
+    idx = gumbel_topk(flat, num, generator)
+    weight = flat.gather(1, idx)
+    return idx // ng, idx % ng, weight
