@@ -22,8 +22,13 @@ class DataConfig:
     grd_size: list[int] = field(default_factory=lambda: [320, 640])  # ground image [H, W] fed to the model
     sat_size: list[int] = field(default_factory=lambda: [512, 512])  # satellite image [H, W]
     mpp_override: float = 0.0  # > 0: metres per pixel at native tile size for every city (DReSS-D)
+    city_mpp: dict[str, float] = field(default_factory=dict)  # extra/overriding per-city m/px at 640 px
+    tile_zoom: int = 20  # Web-Mercator zoom of tiles of cities without an m/px entry (DReSS: 18)
     shift_range_m: float = 20.0  # KITTI: training / test shift noise range (+-)
     rot_range_deg: float = 10.0  # KITTI: orientation noise range (+-); 180 = unknown orientation
+    kitti_tile: str = "north_up"  # KITTI tile: north_up (noise = prior_yaw_deg) | heading_up (tile rotated)
+    split_dir: str = ""  # KITTI folder with {train,test1,test2}_files.txt; empty = <root>
+    eval_seed: int = 0  # seeds the fixed per-sample rolls / noise of val and test samples
     targets_dir: str = ""  # pseudo-target cache folder; empty = <root>/targets
     allow_foreign_targets: bool = False  # accept targets made by another producer configuration
     skip_bad_samples: bool = False  # count and report unreadable samples instead of failing

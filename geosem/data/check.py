@@ -1,0 +1,238 @@
+"""``geosem check-data``: validate a dataset root before training and print a summary.
+
+Checks the layout, every label line, every image named by a sample (header, end marker and a
+cheap decode: 1/8-size for JPEG), offsets outside the tile and the target coverage; ``--dump``
+writes what the loader reads for every sample. Exits 1 when it finds errors.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import sys
+from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
+
+HELP = "validate a VIGOR / KITTI / DReSS-D root and print a summary (counts, bad files, targets)"
+DUMP_HEADER = ["sample_id", "city", "pano_path", "sat_path", "gt_row_px", "gt_col_px",
+               "gt_east_m", "gt_north_m", "gt_yaw_deg"]
+ALL_SPLITS = {"vigor": ["train", "val", "test"], "dressd": ["train", "val", "test"],
+              "kitti": ["train", "val", "test1", "test2"]}
+MAX_LISTED = 20  # errors printed per category (all are counted)
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--dataset", required=True, choices=["vigor", "kitti", "dressd"])
+    p.add_argument("--root", required=True, help="dataset root (the VIGOR / KITTI folder)")
+    p.add_argument("--split", default="", help="one split (default: all of the dataset's splits)")
+    p.add_argument("--label-root", default=None,
+                   help="VIGOR label folder: splits | splits_new | splits__corrected")
+    p.add_argument("--area", default=None, choices=["same", "cross"])
+    p.add_argument("--cities", default=None, help="comma-separated same-area cities")
+    p.add_argument("--train-cities", default=None, help="comma-separated cross-area training cities")
+    p.add_argument("--test-cities", default=None, help="comma-separated cross-area test cities")
+    p.add_argument("--split-dir", default=None, help="KITTI split-file folder (default: the root)")
+    p.add_argument("--targets-dir", default=None, help="pseudo-target folder (default: <root>/targets)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="any other data.* setting, e.g. --set positives_only=false")
+    p.add_argument("--dump", default=None, metavar="FILE.csv",
+                   help="write every sample as the loader reads it (CSV with a header row)")
+    p.add_argument("--workers", type=int, default=min(8, os.cpu_count() or 1), help="image-check threads")
+    p.add_argument("--no-decode", action="store_true", help="check headers and end markers only")
+
+
+def _cities(s: str | None) -> list[str] | None:
+    return None if s is None else [c for c in s.split(",") if c]
+
+
+def data_config(args):
+    """A DataConfig from the defaults and the command line (skip_bad_samples on: collect all)."""
+    from omegaconf import OmegaConf
+
+    from geosem.data.config import DataConfig
+
+    cfg = OmegaConf.structured(DataConfig)
+    over = {"dataset": args.dataset, "root": args.root, "skip_bad_samples": True}
+    for key, val in (("label_root", args.label_root), ("area", args.area), ("cities", _cities(args.cities)),
+                     ("train_cities", _cities(args.train_cities)), ("test_cities", _cities(args.test_cities)),
+                     ("split_dir", args.split_dir), ("targets_dir", args.targets_dir)):
+        if val is not None:
+            over[key] = val
+    cfg = OmegaConf.merge(cfg, over)
+    for item in args.set:
+        if "=" not in item:
+            raise ValueError(f"--set '{item}': expected KEY=VALUE")
+        key = item.split("=", 1)[0]
+        if key not in cfg:
+            raise ValueError(f"--set '{item}': unknown data key '{key}'; valid: {', '.join(sorted(cfg))}")
+        cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([item]))
+    return cfg
+
+
+class Report:
+    """Errors by category; counts per split and city; image sizes; target coverage."""
+
+    def __init__(self):
+        self.errors: dict[str, list[str]] = {}
+        self.warnings: dict[str, list[str]] = {}
+        self.counts: dict[str, Counter] = {}
+        self.sizes: dict[str, Counter] = {"ground": Counter(), "satellite": Counter()}
+        self.coverage: dict[str, dict[str, tuple[int, int]]] = {}
+
+    def error(self, category: str, msg: str) -> None:
+        self.errors.setdefault(category, []).append(msg)
+
+    def warn(self, category: str, msg: str) -> None:
+        self.warnings.setdefault(category, []).append(msg)
+
+    def n_errors(self) -> int:
+        return sum(len(v) for v in self.errors.values())
+
+    def print(self, out=None) -> None:
+        out = out or sys.stdout
+        for split, c in self.counts.items():
+            cities = ", ".join(f"{k} {v}" for k, v in sorted(c.items()))
+            print(f"split {split}: {sum(c.values())} samples ({cities})", file=out)
+        for kind, c in self.sizes.items():
+            sizes = ", ".join(f"{h}x{w}: {n}" for (h, w), n in c.most_common())
+            print(f"{kind} image sizes (HxW): {sizes or 'none read'}", file=out)
+        for split, cov in self.coverage.items():
+            parts = ", ".join(f"{k} {h}/{n} ({100.0 * h / max(n, 1):.1f}%)" for k, (h, n) in cov.items())
+            print(f"split {split}: target coverage: {parts}", file=out)
+        for level, table in (("WARNING", self.warnings), ("ERROR", self.errors)):
+            for cat, msgs in table.items():
+                print(f"{level} {cat}: {len(msgs)}", file=out)
+                for m in msgs[:MAX_LISTED]:
+                    print(f"  {m}", file=out)
+                if len(msgs) > MAX_LISTED:
+                    print(f"  ... and {len(msgs) - MAX_LISTED} more", file=out)
+        print(f"{'FAILED' if self.n_errors() else 'OK'}: {self.n_errors()} error(s)", file=out)
+
+
+def _describe_all(ds, split: str, rep: Report) -> list:
+    """``(meta | None)`` per sample; val/test use the loader's fixed draws, train a seeded one."""
+    import numpy as np
+
+    from geosem.data.io import DataError
+
+    metas = []
+    for i in range(len(ds)):
+        rng = np.random.default_rng([int(ds.cfg.eval_seed), i]) if ds.random_per_load else None
+        try:
+            metas.append(ds.describe(i, rng))
+        except DataError as e:
+            rep.error("unreadable samples", f"{split}[{i}]: {e}")
+            metas.append(None)
+    return metas
+
+
+def _check_offsets(metas, split: str, rep: Report) -> None:
+    """A positive outside its tile is an error; a semi-positive (``#semi``) just past the edge
+    is a warning (the released VIGOR labels have some, e.g. col 643 of 640)."""
+    for m in metas:
+        if m is None:
+            continue
+        r, c = m.rowcol_native()
+        n = m.sat_native_px
+        if not (0 <= r < n and 0 <= c < n):
+            msg = (f"{split} {m.sample_id}: camera at (row {r:.1f}, col {c:.1f}) outside the {n}x{n} tile "
+                   f"{m.sat_rel}")
+            if "#semi" in m.sample_id:
+                rep.warn("semi-positive offsets outside the tile", msg)
+            else:
+                rep.error("offsets outside the tile", msg)
+
+
+def _check_images(paths: dict[str, str], workers: int, decode: bool, rep: Report) -> None:
+    """Verify every unique image once, in threads (OpenCV releases the GIL)."""
+    from tqdm import tqdm
+
+    from geosem.data.io import DataError, verify_image
+
+    def one(item):
+        path, kind = item
+        try:
+            return kind, path, verify_image(path, decode), None
+        except DataError as e:
+            return kind, path, None, str(e)
+
+    items = sorted(paths.items())
+    with ThreadPoolExecutor(max(1, workers)) as pool:
+        for kind, _path, size, err in tqdm(pool.map(one, items), total=len(items), desc="images",
+                                           unit="img", disable=len(items) < 200, file=sys.stderr):
+            if err:
+                rep.error("missing or unreadable images", err)
+            else:
+                rep.sizes[kind][size] += 1
+
+
+def _coverage(ds, metas) -> dict[str, tuple[int, int]]:
+    from geosem.data.targets import TARGET_KINDS, target_path
+
+    out = {}
+    valid = [m for m in metas if m is not None]
+    for kind in TARGET_KINDS:
+        key = "grd_rel" if kind.startswith("grd") else "sat_rel"
+        have = sum(target_path(ds.targets_dir, kind, getattr(m, key)).is_file() for m in valid)
+        out[kind] = (have, len(valid))
+    return out
+
+
+def dump_rows(ds, metas) -> list[list]:
+    rows = []
+    for m in metas:
+        if m is None:
+            continue
+        r, c = m.rowcol_native()
+        rows.append([m.sample_id, m.city, str(ds.root / m.grd_rel), str(ds.root / m.sat_rel), f"{r:.4f}",
+                     f"{c:.4f}", f"{m.xy_m[0]:.4f}", f"{m.xy_m[1]:.4f}", f"{m.yaw_deg:.6f}"])
+    return rows
+
+
+def check(cfg, splits: list[str], workers: int, decode: bool, dump: str | None) -> Report:
+    from geosem.data.build import build_dataset
+    from geosem.data.io import DataError
+
+    rep, images, rows = Report(), {}, []
+    for split in splits:
+        try:
+            ds = build_dataset(cfg, split)
+        except (DataError, ValueError) as e:
+            rep.error("layout / configuration", f"split {split}: {e}")
+            continue
+        for msg in ds.bad_lines:
+            rep.error("malformed label lines", msg)
+        metas = _describe_all(ds, split, rep)
+        rep.counts[split] = Counter(m.city for m in metas if m is not None)
+        _check_offsets(metas, split, rep)
+        rep.coverage[split] = _coverage(ds, metas)
+        for m in metas:
+            if m is not None:
+                images[str(ds.root / m.grd_rel)] = "ground"
+                images[str(ds.root / m.sat_rel)] = "satellite"
+        rows += dump_rows(ds, metas)
+    _check_images(images, workers, decode, rep)
+    if dump:
+        with open(dump, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(DUMP_HEADER)
+            w.writerows(rows)
+    return rep
+
+
+def run(args) -> int:
+    try:
+        cfg = data_config(args)
+    except ValueError as e:
+        print(f"check-data: {e}", file=sys.stderr)
+        return 2
+    if args.split and args.split not in ALL_SPLITS[args.dataset] + ["test"]:
+        print(f"check-data: unknown split '{args.split}'; known: {', '.join(ALL_SPLITS[args.dataset])}",
+              file=sys.stderr)
+        return 2
+    splits = [args.split] if args.split else ALL_SPLITS[args.dataset]
+    rep = check(cfg, splits, args.workers, not args.no_decode, args.dump)
+    rep.print()
+    if args.dump:
+        print(f"wrote {args.dump}")
+    return 1 if rep.n_errors() else 0

@@ -1,0 +1,160 @@
+"""Image decoding for the loaders: OpenCV, reduced-size JPEG decoding, INTER_AREA resizing.
+
+Every function works on whole arrays (no Python loops over pixels). Images come back as
+``uint8 [H, W, 3]`` RGB arrays; :func:`to_chw_float` turns them into ``float32 [3, H, W]`` in
+``[0, 1]``. Bad files raise :class:`DataError` naming the file and what was expected.
+"""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+_PNG_END = b"IEND\xaeB`\x82"
+_REDUCED = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2))
+
+
+class DataError(ValueError):
+    """A dataset file, folder or label line that does not match what the loader expects."""
+
+
+def read_bytes(path: str | Path) -> np.ndarray:
+    """The whole file as ``uint8 [N]``; a missing file is a :class:`DataError`."""
+    try:
+        return np.fromfile(str(path), dtype=np.uint8)
+    except FileNotFoundError:
+        raise DataError(f"{path}: image file not found") from None
+    except OSError as e:
+        raise DataError(f"{path}: cannot read image file ({e})") from None
+
+
+def _jpeg_size(buf: bytes) -> tuple[int, int] | None:
+    i = 2
+    while i + 9 < len(buf):
+        if buf[i] != 0xFF:
+            return None
+        marker = buf[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in _JPEG_SOF:
+            h, w = struct.unpack(">HH", buf[i + 5 : i + 9])
+            return h, w
+        (seg_len,) = struct.unpack(">H", buf[i + 2 : i + 4])
+        i += 2 + seg_len
+    return None
+
+
+def header_size(buf: np.ndarray | bytes, path: str | Path = "<buffer>") -> tuple[str, int, int]:
+    """``(format, height, width)`` read from a PNG / JPEG header without decoding pixels."""
+    head = bytes(buf[:65536])
+    if head[:8] == _PNG_MAGIC and head[12:16] == b"IHDR":
+        w, h = struct.unpack(">II", head[16:24])
+        return "png", h, w
+    if head[:2] == b"\xff\xd8":
+        size = _jpeg_size(head) or _jpeg_size(bytes(buf))
+        if size is not None:
+            return "jpeg", size[0], size[1]
+        raise DataError(f"{path}: JPEG header without a frame (SOF) marker: corrupt file")
+    raise DataError(f"{path}: not a PNG or JPEG file (expected an image; got {len(buf)} bytes)")
+
+
+def image_size(path: str | Path) -> tuple[int, int]:
+    """``(height, width)`` of an image file from its header (reads at most 64 KiB)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(65536)
+    except FileNotFoundError:
+        raise DataError(f"{path}: image file not found") from None
+    fmt, h, w = header_size(np.frombuffer(head, np.uint8), path)
+    return h, w
+
+
+def check_complete(buf: np.ndarray, fmt: str, path: str | Path) -> None:
+    """Refuse a truncated file: a PNG must end with its IEND chunk, a JPEG with EOI."""
+    tail = bytes(buf[-64:])
+    ok = _PNG_END in tail if fmt == "png" else b"\xff\xd9" in tail
+    if not ok:
+        raise DataError(f"{path}: truncated {fmt.upper()} file (no end marker); re-download or re-extract it")
+
+
+def reduce_flag(fmt: str, native_hw: tuple[int, int], out_hw: tuple[int, int] | None) -> tuple[int, int]:
+    """``(imread flag, factor)``: the largest JPEG DCT reduction (8, 4, 2) that keeps the
+    decoded image at least as large as ``out_hw``; PNG always decodes at full size."""
+    if fmt != "jpeg" or out_hw is None:
+        return cv2.IMREAD_COLOR, 1
+    for f, flag in _REDUCED:
+        if out_hw[0] * f <= native_hw[0] and out_hw[1] * f <= native_hw[1]:
+            return flag, f
+    return cv2.IMREAD_COLOR, 1
+
+
+def read_rgb(path: str | Path, out_hw: tuple[int, int] | None = None) -> tuple[np.ndarray, tuple[int, int]]:
+    """Decode ``path`` to RGB ``uint8 [H, W, 3]`` at ``out_hw`` (``None``: native size).
+
+    Returns the image and the native ``(height, width)``. JPEGs are decoded at 1/2, 1/4 or 1/8
+    size when that is still at least ``out_hw``; the rest of the way uses ``INTER_AREA``.
+    """
+    buf = read_bytes(path)
+    fmt, h, w = header_size(buf, path)
+    check_complete(buf, fmt, path)
+    flag, _ = reduce_flag(fmt, (h, w), out_hw)
+    img = cv2.imdecode(buf, flag)
+    if img is None:
+        raise DataError(f"{path}: corrupt {fmt.upper()} file (OpenCV could not decode it)")
+    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    if out_hw is not None and img.shape[:2] != tuple(out_hw):
+        img = cv2.resize(img, (out_hw[1], out_hw[0]), interpolation=cv2.INTER_AREA)
+    return img, (h, w)
+
+
+def verify_image(path: str | Path, decode: bool = True) -> tuple[int, int]:
+    """Cheap readability check: header, end marker and (``decode``) a 1/8-size JPEG decode or a
+    full PNG decode. Returns the native ``(height, width)``; raises :class:`DataError`."""
+    buf = read_bytes(path)
+    fmt, h, w = header_size(buf, path)
+    check_complete(buf, fmt, path)
+    if decode:
+        flag = cv2.IMREAD_REDUCED_COLOR_8 if fmt == "jpeg" else cv2.IMREAD_UNCHANGED
+        if cv2.imdecode(buf, flag) is None:
+            raise DataError(f"{path}: corrupt {fmt.upper()} file (OpenCV could not decode it)")
+    return h, w
+
+
+def to_chw_float(img: np.ndarray):
+    """``uint8 [H, W, 3]`` -> ``torch.float32 [3, H, W]`` in ``[0, 1]``."""
+    import torch
+
+    return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float().div_(255.0)
+
+
+def resize_map(arr: np.ndarray, out_hw: tuple[int, int], kind: str) -> np.ndarray:
+    """Resize a target map ``[H, W]`` or ``[C, H, W]`` to ``out_hw``.
+
+    ``kind``: ``nearest`` (masks and depth: no invented values across edges, pixel-centre
+    consistent ``INTER_NEAREST_EXACT``), ``area`` (continuous values and soft classes).
+    """
+    interp = {"nearest": cv2.INTER_NEAREST_EXACT, "area": cv2.INTER_AREA}[kind]
+    if arr.shape[-2:] == tuple(out_hw):
+        return arr
+    if arr.ndim == 2:
+        return cv2.resize(arr, (out_hw[1], out_hw[0]), interpolation=interp)
+    hwc = np.ascontiguousarray(np.moveaxis(arr, 0, -1))
+    out = cv2.resize(hwc, (out_hw[1], out_hw[0]), interpolation=interp)
+    if out.ndim == 2:
+        out = out[..., None]
+    return np.ascontiguousarray(np.moveaxis(out, -1, 0))
+
+
+def worker_init(worker_id: int = 0) -> None:
+    """DataLoader ``worker_init_fn``: one OpenCV and one torch thread per worker (parallelism
+    comes from the workers; nested thread pools only oversubscribe the cores)."""
+    import torch
+
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
