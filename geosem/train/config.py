@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 
 @dataclass
@@ -13,13 +13,19 @@ class TrainConfig:
     max_steps: int = 0  # optimizer steps; > 0 overrides epochs
     lr: float = 1.0e-4  # Adam learning rate
     weight_decay: float = 0.0  # Adam weight decay
+    betas: list[float] = field(default_factory=lambda: [0.9, 0.999])  # Adam betas
+    lr_schedule: str = "constant"  # constant | cosine (after warmup)
+    warmup_steps: int = 0  # linear warm-up steps
+    grad_clip: float = 0.0  # > 0: clip the global gradient norm
     log_every: int = 10  # steps between scalar logs
-    image_every: int = 200  # steps between TensorBoard images
-    ckpt_every: int = 500  # steps between checkpoints
+    image_every: int = 200  # steps between TensorBoard images (0 = never)
+    ckpt_every: int = 500  # steps between checkpoints (a checkpoint is also written at the end)
     keep_last: int = 3  # checkpoints kept besides the best
-    val_every: int = 0  # steps between validations; 0 = once per epoch
+    val_every: int = 0  # steps between validations; 0 = once per epoch; < 0 = never
+    val_max_samples: int = 0  # > 0: validate on the first N validation samples only
     max_bad_steps: int = 20  # consecutive NaN/Inf steps before the run stops
     mixed_precision: str = "bf16"  # bf16 feature region | no
+    progress: bool = True  # tqdm progress bar on the main process
 
 
 @dataclass
@@ -31,3 +37,4 @@ class EvalConfig:
     ransac_refine_iters: int = 4  # refinement passes on hard inliers
     ransac_refine_threshold_m: float = 2.5  # hard inlier threshold for refinement
     batch_size: int = 8  # evaluation batch per process
+    seed: int = 0  # seed of the correspondence sampling / RANSAC generator

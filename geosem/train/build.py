@@ -1,0 +1,162 @@
+"""Build the pieces of a run from a config: accelerator, model, data, optimizer, scheduler.
+
+``model.backend=toy`` / ``data.dataset=toy`` select the test doubles of :mod:`geosem.train.toy`;
+everything else goes to the real registries (``geosem.models.build_model``,
+``geosem.data.build_dataset``).
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+
+import torch
+
+from geosem.train.batching import BatchPlan, EvalSampler, TrainSampler
+
+
+def build_model(cfg) -> torch.nn.Module:
+    if cfg.model.backend == "toy":
+        from geosem.train.toy import ToyModel
+
+        return ToyModel(cfg)
+    from geosem.models.registry import build_model as real_build
+
+    return real_build(cfg)
+
+
+def required_targets(cfg):
+    try:
+        from geosem.losses.objective import required_targets as req
+    except ImportError:
+        return None
+    return req(cfg)
+
+
+def build_dataset(cfg, split: str):
+    if cfg.data.dataset == "toy":
+        from geosem.train.toy import ToyDataset
+
+        return ToyDataset(split, seed=cfg.data.val_seed)
+    try:
+        from geosem.data import build_dataset as real_build
+    except ImportError as e:
+        raise RuntimeError("geosem.data.build_dataset is not available in this checkout; "
+                           "use data.dataset=toy for a harness smoke run") from e
+    params = inspect.signature(real_build).parameters
+    need = required_targets(cfg)
+    for name in ("need_targets", "targets"):
+        if name in params:
+            return real_build(cfg.data, split, **{name: need})
+    return real_build(cfg.data, split)
+
+
+def collate_fn(cfg):
+    if cfg.data.dataset != "toy":
+        try:
+            from geosem.data import collate
+
+            return collate
+        except ImportError:
+            pass
+    from geosem.data.sample import collate
+
+    return collate
+
+
+def mix_seed(*parts: int) -> int:
+    h = 0x9E3779B97F4A7C15
+    for p in parts:
+        h = (h ^ (int(p) + 0x632BE59BD9B4E019 + (h << 6) + (h >> 2))) & 0xFFFFFFFFFFFFFFFF
+    return h & 0x7FFFFFFFFFFFFFFF
+
+
+class EpochSeeded(torch.utils.data.Dataset):
+    """Loads sample ``i`` of epoch ``e`` under torch's RNG seeded with ``(seed, e, i)``.
+
+    A training sample's augmentation then depends on nothing but ``(seed, epoch, index)``: not
+    on the worker that loads it nor on the process count, so a resumed run and a run on any
+    number of processes see exactly the same samples. The caller's RNG state is restored.
+    """
+
+    def __init__(self, dataset, seed: int):
+        self.dataset, self.seed, self.epoch = dataset, seed, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+        if hasattr(self.dataset, "set_epoch"):
+            self.dataset.set_epoch(epoch)
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, i: int):
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(mix_seed(self.seed, self.epoch, i))
+            return self.dataset[i]
+
+
+def _worker_init():
+    try:
+        from geosem.data.io import worker_init
+
+        return worker_init
+    except ImportError:
+        return None
+
+
+def train_loader(cfg, dataset: EpochSeeded, plan: BatchPlan, rank: int) -> torch.utils.data.DataLoader:
+    sampler = TrainSampler(len(dataset), plan, rank, cfg.run.seed)
+    workers = int(cfg.data.num_workers)
+    return torch.utils.data.DataLoader(
+        dataset, batch_size=plan.per_device, sampler=sampler, collate_fn=collate_fn(cfg),
+        num_workers=workers, worker_init_fn=_worker_init() if workers else None,
+        persistent_workers=False, drop_last=False)
+
+
+def eval_loader(cfg, dataset, processes: int, rank: int, batch_size: int) -> torch.utils.data.DataLoader:
+    sampler = EvalSampler(len(dataset), processes, rank)
+    indexed = Indexed(dataset)
+    workers = int(cfg.data.num_workers)
+    return torch.utils.data.DataLoader(
+        indexed, batch_size=batch_size, sampler=sampler, collate_fn=collate_fn(cfg),
+        num_workers=workers, worker_init_fn=_worker_init() if workers else None)
+
+
+class Indexed(torch.utils.data.Dataset):
+    """Adds ``_index`` (the dataset index) to every sample, for the de-duplicating gather."""
+
+    def __init__(self, dataset):
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, i: int) -> dict:
+        item = dict(self.dataset[i])
+        item["_index"] = torch.tensor(i)
+        return item
+
+
+def build_optimizer(cfg, model: torch.nn.Module) -> torch.optim.Optimizer:
+    params = [p for p in model.parameters() if p.requires_grad]
+    if not params:
+        raise ValueError("the model has no trainable parameters")
+    betas = tuple(float(b) for b in cfg.train.betas)
+    return torch.optim.Adam(params, lr=cfg.train.lr, betas=betas, weight_decay=cfg.train.weight_decay)
+
+
+def build_scheduler(cfg, optimizer, total_steps: int):
+    kind, warm = cfg.train.lr_schedule, int(cfg.train.warmup_steps)
+    if kind not in ("constant", "cosine"):
+        raise ValueError(f"train.lr_schedule={kind!r}; expected constant | cosine")
+
+    def factor(step: int) -> float:
+        if warm > 0 and step < warm:
+            return (step + 1) / warm
+        if kind == "constant":
+            return 1.0
+        progress = min(1.0, (step - warm) / max(1, total_steps - warm))
+        return 0.5 * (1.0 + math.cos(math.pi * progress))
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)

@@ -1,0 +1,234 @@
+"""The training loop: build, resume, step (with bad-step skipping), validate, checkpoint.
+
+One process or many (``accelerate launch`` / ``torchrun``): the script does not change. Every
+optimizer step consumes one global batch (:mod:`geosem.train.batching`). Per step a single
+all-reduce carries the loss terms, their finiteness flags, the gradient flag and the stop
+request, so all processes agree on skipping a bad step and on stopping after a signal.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import time
+from pathlib import Path
+
+import torch
+
+from geosem.train import build
+from geosem.train.batching import resolve_batch
+from geosem.train.checkpoint import CheckpointWriter, load_model_weights, restore_rng
+from geosem.train.evaluate import predict_split, to_device
+from geosem.train.runlog import LOG, TBLogger
+from geosem.train.state import RunState, check_resume_config, config_yaml
+
+STOP_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
+
+
+class BadStepLimit(RuntimeError):
+    """``train.max_bad_steps`` consecutive steps had a non-finite loss or gradient."""
+
+
+class Trainer:
+    def __init__(self, cfg, run_dir: Path, resume: Path | None = None, stop_at_step: int = 0,
+                 model: torch.nn.Module | None = None):
+        self.cfg, self.run_dir, self.stop_at_step = cfg, Path(run_dir), stop_at_step
+        self.stop_signal: int | None = None
+        self._setup(model)
+        self.state = RunState()
+        if resume is not None:
+            self._resume(resume)
+        self.loss_history: list[float] = []  # global total loss of every step (tests, bench)
+
+    # ---- build ----------------------------------------------------------------------------
+    def _setup(self, model) -> None:
+        from accelerate import Accelerator, PartialState
+
+        from devices import seed_everything, set_deterministic
+
+        cfg = self.cfg
+        if cfg.run.deterministic:
+            set_deterministic(True)
+        processes = PartialState(cpu=cfg.run.device == "cpu").num_processes
+        self.plan = resolve_batch(cfg.train.global_batch, cfg.train.per_device_batch, processes)
+        acc = Accelerator(cpu=cfg.run.device == "cpu", mixed_precision="no",
+                          gradient_accumulation_steps=self.plan.accumulation)
+        self.acc = acc
+        seed_everything(int(cfg.run.seed))
+        model = model if model is not None else build.build_model(cfg)
+        self.train_set = build.EpochSeeded(build.build_dataset(cfg, "train"), cfg.run.seed)
+        self.val_set = build.build_dataset(cfg, "val") if cfg.train.val_every >= 0 else None
+        self.loader = build.train_loader(cfg, self.train_set, self.plan, acc.process_index)
+        self.total_steps = self._total_steps()
+        optimizer = build.build_optimizer(cfg, model)
+        self.model, self.optimizer = acc.prepare(model, optimizer)
+        self.scheduler = build.build_scheduler(cfg, self.optimizer.optimizer, self.total_steps)
+        seed_everything(int(build.mix_seed(cfg.run.seed, acc.process_index)) % 2**32)
+        self.ckpt = CheckpointWriter(self.run_dir, acc, cfg.train.keep_last)
+        self.tb = TBLogger(self.run_dir / "tb", acc.is_main_process)
+        LOG.info("%s; %d steps per epoch, %d steps in all; device %s", self.plan.describe(),
+                 self.steps_per_epoch, self.total_steps, acc.device)
+
+    @property
+    def steps_per_epoch(self) -> int:
+        return self.loader.sampler.steps_per_epoch
+
+    def _total_steps(self) -> int:
+        if self.cfg.train.max_steps > 0:
+            return int(self.cfg.train.max_steps)
+        return int(self.cfg.train.epochs) * self.steps_per_epoch
+
+    def unwrapped_grid(self):
+        from geosem.geometry import BEVGrid
+
+        g = self.cfg.model.grid
+        return BEVGrid(g.n, g.extent, g.n_z, g.z_min, g.z_max)
+
+    @property
+    def unwrapped(self) -> torch.nn.Module:
+        return self.acc.unwrap_model(self.model)
+
+    # ---- resume ---------------------------------------------------------------------------
+    def _resume(self, path: Path) -> None:
+        from geosem.train.checkpoint import load_checkpoint
+
+        ck = load_checkpoint(path, self.acc.process_index)
+        check_resume_config(ck["config_yaml"], self.cfg, path)
+        load_model_weights(self.unwrapped, ck["model"], str(path / "model.safetensors"))
+        self.optimizer.optimizer.load_state_dict(ck["optimizer"])
+        self.state = RunState.from_dict(ck["trainer"])
+        self.scheduler.load_state_dict(self.state.scheduler)
+        if self.state.processes != self.plan.processes:
+            LOG.warning("resuming a %d-process run on %d processes: data order is kept, RNG streams are not",
+                        self.state.processes, self.plan.processes)
+        if ck["rng"] is not None:
+            restore_rng(ck["rng"])
+        LOG.info("resumed %s at step %d (epoch %d, step %d of the epoch)", path, self.state.global_step,
+                 self.state.epoch, self.state.step_in_epoch)
+
+    # ---- signals --------------------------------------------------------------------------
+    def _on_signal(self, signum, frame) -> None:
+        if self.stop_signal is not None:
+            raise KeyboardInterrupt
+        self.stop_signal = signum
+        LOG.warning("%s received: finishing this step, saving a checkpoint and exiting "
+                    "(send it again to abort without saving)", signal.Signals(signum).name)
+
+    def _install_signals(self) -> dict:
+        old = {}
+        for s in STOP_CODES:
+            try:
+                old[s] = signal.signal(s, self._on_signal)
+            except ValueError:  # not the main thread
+                pass
+        return old
+
+    # ---- one step -------------------------------------------------------------------------
+    def _micro_step(self, batch: dict) -> dict[str, torch.Tensor]:
+        from devices import fp32_region
+
+        with self.acc.accumulate(self.model):
+            pred = self.model(batch)
+            with fp32_region(pred, device=self.acc.device) as pred32:
+                losses = self.unwrapped.loss(pred32, batch)
+            self.acc.backward(losses["total"])
+        self._last = (pred, batch)
+        return {k: v.detach().float() for k, v in losses.items()}
+
+    def _grads_finite(self) -> bool:
+        grads = [p.grad for p in self.unwrapped.parameters() if p.grad is not None]
+        return bool(torch.stack([torch.isfinite(g).all() for g in grads]).all()) if grads else True
+
+    def _agree(self, terms: dict[str, torch.Tensor], grads_ok: bool) -> tuple[dict, list[str], bool]:
+        """One all-reduce: global mean of each term, the names of non-finite ones, stop flag."""
+        names = sorted(terms)
+        vals = torch.stack([terms[k] for k in names]).to(self.acc.device)
+        finite = torch.isfinite(vals)
+        stop = float(self.stop_signal is not None)
+        vec = torch.cat([torch.where(finite, vals, torch.zeros_like(vals)), (~finite).float(),
+                         torch.tensor([float(not grads_ok), stop], device=self.acc.device)])
+        vec = self.acc.reduce(vec, "sum") if self.acc.num_processes > 1 else vec
+        n = len(names)
+        mean = {k: float(vec[i]) / self.plan.processes for i, k in enumerate(names)}
+        bad = [k for i, k in enumerate(names) if vec[n + i] > 0]
+        if vec[2 * n] > 0 and not bad:
+            bad = ["gradient"]
+        return mean, bad, bool(vec[2 * n + 1] > 0)
+
+    def _step(self, it) -> tuple[dict, list[str], bool, float, float]:
+        from devices import synchronize
+
+        t0 = time.perf_counter()
+        data_s = 0.0
+        sums: dict[str, torch.Tensor] = {}
+        for _ in range(self.plan.accumulation):
+            td = time.perf_counter()
+            batch = to_device(next(it), self.acc.device)
+            data_s += time.perf_counter() - td
+            for k, v in self._micro_step(batch).items():
+                sums[k] = sums.get(k, 0) + v / self.plan.accumulation
+        mean, bad, stop = self._agree(sums, self._grads_finite())
+        if bad:
+            self.optimizer.zero_grad(set_to_none=True)
+        else:
+            if self.cfg.train.grad_clip > 0:
+                self.acc.clip_grad_norm_(self.model.parameters(), self.cfg.train.grad_clip)
+            self.optimizer.step()
+            self.scheduler.step()
+            self.optimizer.zero_grad(set_to_none=True)
+        synchronize(self.acc.device)
+        return mean, bad, stop, data_s, time.perf_counter() - t0 - data_s
+
+    def _count_bad(self, bad: list[str]) -> None:
+        s = self.state
+        if not bad:
+            s.bad_consecutive = 0
+            return
+        s.bad_consecutive += 1
+        s.bad_total += 1
+        LOG.warning("step %d skipped: non-finite %s (%d consecutive, %d in all)", s.global_step,
+                    ", ".join(bad), s.bad_consecutive, s.bad_total)
+        if s.bad_consecutive >= self.cfg.train.max_bad_steps:
+            raise BadStepLimit(
+                f"stopping: {s.bad_consecutive} consecutive steps had a non-finite loss or gradient "
+                f"(train.max_bad_steps={self.cfg.train.max_bad_steps}); last bad terms: {', '.join(bad)}; "
+                f"the last good checkpoint is under {self.run_dir / 'checkpoints'}")
+
+    # ---- validation and checkpoints -------------------------------------------------------
+    def validate(self) -> float:
+        loader = build.eval_loader(self.cfg, self.val_set, self.acc.num_processes, self.acc.process_index,
+                                   self.cfg.eval.batch_size)
+        n = self.cfg.train.val_max_samples
+        max_batches = -(-n // (self.cfg.eval.batch_size * self.acc.num_processes)) if n > 0 else 0
+        rows = predict_split(self.unwrapped, loader, self.acc, False, self.cfg.eval.seed, max_batches)
+        from geosem.train.metrics import metrics_from_rows
+
+        m = metrics_from_rows(rows, kitti=self.cfg.data.dataset == "kitti")
+        self.tb.scalars({f"val/{k}": v for k, v in m.items() if not math.isnan(v)}, self.state.global_step)
+        LOG.info("validation at step %d: mean localisation error %.2f m, median %.2f m, mean yaw error "
+                 "%.1f deg (%d samples, %d failed)", self.state.global_step, m["loc_mean_m"],
+                 m["loc_median_m"], m["ori_mean_deg"], m["n_samples"], m["n_failed"])
+        return float(m["loc_mean_m"])
+
+    def save(self) -> Path:
+        s = self.state
+        s.scheduler = self.scheduler.state_dict()
+        s.processes, s.per_device = self.plan.processes, self.plan.per_device
+        path = self.ckpt.save(s.global_step, self.unwrapped.trainable_state_dict(),
+                              self.optimizer.optimizer.state_dict(), s.to_dict(), config_yaml(self.cfg),
+                              str(self.cfg.model.encoder.path))
+        s.last_checkpoint = str(path)
+        return path
+
+    def _validate_and_save(self) -> None:
+        if self.val_set is None:
+            self.save()
+            return
+        err = self.validate()
+        improved = math.isfinite(err) and err < self.state.best_val
+        if improved:
+            self.state.best_val, self.state.best_step = err, self.state.global_step
+        path = self.save()
+        if improved:
+            self.ckpt.mark_best(path)
+            LOG.info("new best checkpoint (%.3f m) at step %d", err, self.state.global_step)

@@ -1,0 +1,63 @@
+"""The resumable position of a run and the config check on resume."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+# keys that may change between a run and its resume: they do not change what is computed
+RESUME_MAY_CHANGE = (
+    "run.name", "run.out_dir", "train.log_every", "train.image_every", "train.ckpt_every",
+    "train.keep_last", "train.progress", "train.max_bad_steps", "data.num_workers", "eval.batch_size",
+)
+
+
+@dataclass
+class RunState:
+    epoch: int = 0  # epoch of the next step
+    step_in_epoch: int = 0  # optimizer steps of that epoch already taken
+    global_step: int = 0  # optimizer steps taken (skipped bad steps included)
+    samples_seen: int = 0
+    bad_consecutive: int = 0
+    bad_total: int = 0
+    best_val: float = math.inf  # lowest validation mean localisation error (m)
+    best_step: int = -1
+    processes: int = 1
+    per_device: int = 0
+    last_checkpoint: str = ""
+    scheduler: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["best_val"] = None if math.isinf(self.best_val) else self.best_val
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> RunState:
+        known = set(cls.__dataclass_fields__)
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"trainer.json: unknown keys {sorted(unknown)}; expected {sorted(known)}")
+        out = cls(**d)
+        out.best_val = math.inf if d.get("best_val") is None else float(d["best_val"])
+        return out
+
+
+def config_yaml(cfg) -> str:
+    return OmegaConf.to_yaml(cfg, resolve=True)
+
+
+def check_resume_config(saved_yaml: str, cfg, where: Path) -> None:
+    """Refuse to resume with a config that differs (beyond :data:`RESUME_MAY_CHANGE`)."""
+    from geosem.config import config_diff
+
+    saved = OmegaConf.create(saved_yaml)
+    diffs = [d for d in config_diff(saved, cfg) if d.split(":", 1)[0] not in RESUME_MAY_CHANGE]
+    if diffs:
+        raise ValueError(
+            f"refusing to resume {where}: the config differs from the checkpoint's "
+            f"(checkpoint -> now):\n  " + "\n  ".join(diffs)
+            + "\nresume with the same config (and overrides), or start a new --run-dir")

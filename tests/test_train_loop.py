@@ -1,0 +1,123 @@
+"""Training loop: determinism, exact resume (also after SIGTERM), bad-step skipping, config checks."""
+
+import os
+import signal
+
+import pytest
+import torch
+from _train_toy import make_trainer, params, toy_config
+
+from geosem.train.checkpoint import latest_checkpoint
+from geosem.train.fit import fit
+from geosem.train.loop import BadStepLimit
+from geosem.train.state import check_resume_config, config_yaml
+from geosem.train.toy import ToyModel
+
+STEPS = ["train.max_steps=6", "train.val_every=-1", "train.ckpt_every=0", "run.deterministic=true",
+         "train.lr=0.01"]
+
+
+def _run(tmp, *extra, **kw):
+    tr = make_trainer(tmp, *STEPS, *extra, **kw)
+    code = fit(tr)
+    return tr, code
+
+
+def test_same_seed_same_losses(tmp_path):
+    a, _ = _run(tmp_path / "a")
+    b, _ = _run(tmp_path / "b")
+    assert len(a.loss_history) == 6 and a.loss_history == b.loss_history
+    c, _ = _run(tmp_path / "c", "run.seed=1")
+    assert c.loss_history != a.loss_history
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+    full, _ = _run(tmp_path / "full")
+    half, code = _run(tmp_path / "part", stop_at_step=3)
+    assert code == 0 and half.state.global_step == 3
+    ckpt = latest_checkpoint(tmp_path / "part")
+    rest, _ = _run(tmp_path / "part", resume=ckpt)
+    assert half.loss_history + rest.loss_history == full.loss_history
+    for k, v in params(full).items():
+        assert torch.equal(v, params(rest)[k]), k
+
+
+class SignalAt(ToyModel):
+    """Sends SIGTERM to this process during the loss of call ``at``."""
+
+    def __init__(self, at):
+        super().__init__()
+        self.calls, self.at = 0, at
+
+    def loss(self, pred, batch):
+        self.calls += 1
+        if self.calls == self.at:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return super().loss(pred, batch)
+
+
+def test_sigterm_saves_and_resume_is_exact(tmp_path):
+    full, _ = _run(tmp_path / "full")
+    torch.manual_seed(0)
+    tr, code = _run(tmp_path / "sig", model=SignalAt(2))
+    assert code == 143 and tr.state.global_step == 2  # the step in flight finishes, then it stops
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    rest, _ = _run(tmp_path / "sig", resume=latest_checkpoint(tmp_path / "sig"))
+    assert rest.state.global_step == 6
+    for k, v in params(full).items():
+        assert torch.equal(v, params(rest)[k]), k
+
+
+class NaNAt(ToyModel):
+    def __init__(self, calls):
+        super().__init__()
+        self.n, self.bad = 0, calls
+
+    def loss(self, pred, batch):
+        out = super().loss(pred, batch)
+        self.n += 1
+        if self.bad == "all" or self.n in self.bad:
+            out["yaw"] = out["yaw"] * float("nan")
+            out["total"] = out["pos"] + out["yaw"]
+        return out
+
+
+def test_nan_step_is_skipped_and_named(tmp_path, caplog):
+    import logging
+
+    logging.getLogger("geosem.train").propagate = True
+    tr = make_trainer(tmp_path, *STEPS, model=NaNAt({3}))
+    logging.getLogger("geosem.train").propagate = True
+    with caplog.at_level(logging.WARNING, logger="geosem.train"):
+        fit(tr)
+    assert tr.state.bad_total == 1 and tr.state.global_step == 6
+    assert any("step 3 skipped: non-finite total, yaw" in r.getMessage() for r in caplog.records)
+    adam_steps = {int(s["step"]) for s in tr.optimizer.optimizer.state.values()}
+    assert adam_steps == {5}  # 6 steps, one without an update
+    assert all(torch.isfinite(v).all() for v in params(tr).values())
+
+
+def test_consecutive_bad_steps_stop_the_run(tmp_path):
+    tr = make_trainer(tmp_path, *STEPS, "train.max_bad_steps=3", model=NaNAt("all"))
+    with pytest.raises(BadStepLimit, match=r"3 consecutive steps .*max_bad_steps=3.*yaw"):
+        fit(tr)
+
+
+def test_resume_with_other_config_is_refused(tmp_path):
+    saved = config_yaml(toy_config("train.lr=0.001"))
+    with pytest.raises(ValueError, match=r"(?s)refusing to resume.*train.lr: 0.001 -> 0.0001"):
+        check_resume_config(saved, toy_config(), tmp_path)
+    check_resume_config(saved, toy_config("train.lr=0.001", "train.log_every=7"), tmp_path)
+
+
+def test_global_batch_that_cannot_divide_is_refused(tmp_path):
+    with pytest.raises(ValueError, match=r"global_batch=4 is not a multiple of .*per_device_batch=3"):
+        make_trainer(tmp_path, "train.per_device_batch=3")
+
+
+def test_accumulation_matches_one_big_batch(tmp_path):
+    a, _ = _run(tmp_path / "a", "train.per_device_batch=4")
+    b, _ = _run(tmp_path / "b", "train.per_device_batch=1")
+    assert b.plan.accumulation == 4
+    for k, v in params(a).items():
+        assert torch.allclose(v, params(b)[k], atol=1e-5), k
