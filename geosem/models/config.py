@@ -3,15 +3,20 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 
 @dataclass
 class EncoderConfig:
-    name: str = "cnn_small"  # registered encoder: dinov2 | cnn_small
+    name: str = "cnn_small"  # registered encoder: dinov2 | cnn_small | pointwise (tests / debugging)
     path: str = ""  # local folder with DINOv2 weights (from_pretrained, local files only)
-    channels: int = 64  # output channels (1024 for DINOv2 ViT-L/14)
+    channels: int = 64  # output channels (1024 for DINOv2 ViT-L/14); checked against the encoder
     radial_blocks: list[int] = field(default_factory=lambda: [11, 23])  # DINOv2 blocks for the radial head
     imagenet_norm: bool = True  # ImageNet mean/std normalisation of inputs
+    trainable: bool = False  # train the encoder (CPU demos with cnn_small); False = frozen, eval mode
+    init_seed: int = 0  # seed of the deterministic random init (cnn_small, pointwise, hf_config)
+    hf_config: dict[str, Any] = field(default_factory=dict)  # dinov2: random-init Dinov2Config kwargs
+    # instead of loading `path` (tests and benchmarks only; never downloads anything)
 
 
 @dataclass
@@ -40,3 +45,10 @@ class ModelConfig:
     temperature: float = 0.1  # matching score temperature
     dustbin_init: float = 1.0  # initial dustbin logit
     num_correspondences: int = 1024  # correspondences sampled for the pose solver
+    radial_head: bool = False  # also build the radial head when height_mode is not radial
+    radial_hidden: int = 128  # width of the radial (surface + depth-bin) head
+    vertical_hidden: int = 64  # width of the learned_softmax per-query height head
+    planar_ffn_ratio: float = 4.0  # FFN width / planar_dim
+    sat_hidden: int = 256  # hidden width of the satellite projector MLP
+    lift_chunk: int = 1  # query heights sampled per chunk (memory: one chunk of F_3D at a time)
+    lift_checkpoint: bool = True  # recompute sampled chunks in backward instead of storing F_3D

@@ -1,0 +1,161 @@
+"""GS-FG^2: FG^2 with the radial likelihood as height weights (paper section 3.2, App. B.6.1).
+
+``forward(batch) -> pred`` (contract keys, docs/contracts.md): the shared encoder runs on both
+views inside the BF16 feature region and its outputs are cast to float32; lifting, the radial
+head, height aggregation, the planar blocks and every head run with autocast off (FP32).
+``loss`` and ``predict_pose`` call ``geosem.losses.objective.objective`` and
+``geosem.pose.predict.predict_pose`` in the FP32 region. Variants differ only by
+``model.height_mode`` (and the loss switches): see ``docs/model.md``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import torch
+from torch import nn
+
+from geosem.geometry import BEVGrid
+from geosem.models.encoders import build_encoder
+from geosem.models.heads import SatelliteBranch, SemanticHead, build_height_aggregator
+from geosem.models.lifting import Lifter
+from geosem.models.planar import GroundBranch
+from geosem.models.radial import RadialHead, radial_likelihood
+from geosem.models.regions import feature_region, fp32_region, to_fp32
+from geosem.models.registry import BACKENDS
+
+RADIAL_KEYS = ("surface_logit", "radial_logits", "depth_mean", "depth_std")
+
+
+def bev_grid(cfg_grid: Any) -> BEVGrid:
+    """``BEVGrid`` from ``model.grid`` (a DictConfig or a GridConfig), with its values checked."""
+    keys = ("n", "extent", "n_z", "z_min", "z_max")
+    if dataclasses.is_dataclass(cfg_grid):
+        cfg_grid = dataclasses.asdict(cfg_grid)
+    g = BEVGrid(**{k: cfg_grid[k] for k in keys})
+    if g.n < 2 or g.n_z < 1 or g.extent <= 0 or g.z_max < g.z_min:
+        raise ValueError(f"model.grid: need n >= 2, n_z >= 1, extent > 0, z_max >= z_min; got {g}")
+    return g
+
+
+def _full_config(cfg_model: Any) -> Any:
+    """A full default config carrying this model section (for ``loss`` / ``predict_pose``)."""
+    from omegaconf import OmegaConf
+
+    from geosem.config import Config
+
+    return OmegaConf.merge(OmegaConf.structured(Config), {"model": cfg_model})
+
+
+@BACKENDS.register("fg2")
+class GSFG2(nn.Module):
+    """FG^2-family model: ``GSFG2(cfg.model, cfg)``; ``cfg`` (the full config) feeds the losses."""
+
+    def __init__(self, cfg_model: Any, cfg: Any = None) -> None:
+        super().__init__()
+        self.cfg = cfg if cfg is not None else _full_config(cfg_model)
+        m = self.cfg.model
+        self.grid = bev_grid(m.grid)
+        self.encoder = build_encoder(m.encoder)
+        c, d = self.encoder.out_channels, int(m.descriptor_dim)
+        self.lifter = Lifter(self.grid, m.lift_chunk, m.lift_checkpoint)
+        self.aggregator = build_height_aggregator(m, c)
+        self.radial_max_m = float(m.radial_max_m)
+        self.radial = None
+        if self.aggregator.needs_radial or m.radial_head:
+            self.radial = RadialHead(
+                self.encoder.radial_channels, m.radial_hidden, m.radial_bins, m.radial_max_m
+            )
+        self.ground = GroundBranch(
+            c, self.grid.n, m.planar_dim, m.planar_blocks, m.planar_heads, m.planar_ffn_ratio, d
+        )
+        self.sat = SatelliteBranch(c, m.sat_hidden, d, self.grid.n)
+        self.semantic = SemanticHead(d, m.semantic_hidden, m.num_classes)
+        self.dustbin = nn.Parameter(torch.tensor(float(m.dustbin_init)))
+        self.bf16 = str(self.cfg.train.mixed_precision) == "bf16"
+
+    # ------------------------------------------------------------ features
+    def encode(self, images: torch.Tensor, with_radial: bool = True) -> dict[str, Any]:
+        """The shared encoder in the feature region; outputs cast to float32 after it."""
+        with feature_region(images.device, self.bf16):
+            out = self.encoder(images, with_radial)
+        radial = [f.float() for f in out["radial_feats"]]
+        return {"appearance": out["appearance"].float(), "radial_feats": radial}
+
+    def radial_outputs(self, feats: dict[str, Any], lg) -> dict[str, torch.Tensor]:
+        """Radial head maps and the likelihood ``ell [B, n, n, n_z]`` (zero at invalid queries)."""
+        r = self.radial(feats["radial_feats"], wrap=lg.wrap)
+        maps = torch.cat([torch.sigmoid(r["surface_logit"]), r["radial_probs"]], dim=1)
+        sampled = self.lifter.lift(maps, lg)  # [B, 1 + R, n, n, n_z]
+        b, n, n_z = sampled.shape[0], self.grid.n, self.grid.n_z
+        flat = sampled.reshape(b, sampled.shape[1], -1)
+        ell = radial_likelihood(flat[:, 0], flat[:, 1:], self.lifter.radius.reshape(-1), self.radial_max_m)
+        out = {k: r[k] for k in RADIAL_KEYS}
+        out["likelihood"] = ell.reshape(b, n, n, n_z)
+        return out
+
+    def ground_bev(self, feats: dict[str, Any], batch: dict) -> dict[str, torch.Tensor]:
+        """Lifting + height aggregation: ``bev [B, C, n, n]``, ``weights``, ``valid_grd`` (+ radial)."""
+        feat = feats["appearance"]
+        lg = self.lifter.grid_for(batch, tuple(feat.shape[-2:]), feat.shape[0])
+        out = self.radial_outputs(feats, lg) if self.radial is not None else {}
+        w = self.aggregator.weights(self.lifter, feat, lg, out.get("likelihood"))
+        out.update(weights=w, valid_grd=lg.valid.any(dim=-1), bev=self.lifter.weighted_sum(feat, lg, w))
+        return out
+
+    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
+        for key in ("grd", "sat"):
+            if key not in batch or not torch.is_tensor(batch[key]) or batch[key].dim() != 4:
+                raise ValueError(f"batch['{key}'] must be a [B, 3, H, W] tensor; keys: {sorted(batch)}")
+        grd, sat = batch["grd"], batch["sat"]
+        f_grd = self.encode(grd, with_radial=self.radial is not None)
+        f_sat = self.encode(sat, with_radial=False)
+        with fp32_region(grd.device):
+            pred = self.ground_bev(f_grd, batch)
+            pred["desc_grd"] = self.ground(pred.pop("bev"))
+            pred["desc_sat"] = self.sat(f_sat["appearance"])
+            pred["sem_logits_grd"] = self.semantic(pred["desc_grd"])
+            pred["sem_logits_sat"] = self.semantic(pred["desc_sat"])
+            n = self.grid.n
+            pred["valid_sat"] = torch.ones(sat.shape[0], n, n, dtype=torch.bool, device=sat.device)
+            pred["dustbin"] = self.dustbin
+        return pred
+
+    # ------------------------------------------------------ loss and pose
+    def loss(self, pred: dict, batch: dict) -> dict[str, torch.Tensor]:
+        from geosem.losses.objective import objective
+
+        with fp32_region(self.dustbin.device):
+            return objective(to_fp32(pred), batch, self.cfg)
+
+    def predict_pose(self, pred: dict, batch: dict, ransac: bool, generator: torch.Generator | None = None):
+        from geosem.pose.predict import predict_pose
+
+        with fp32_region(self.dustbin.device), torch.no_grad():
+            return predict_pose(to_fp32(pred), batch, self.cfg, ransac, generator)
+
+    # ---------------------------------------------------------- checkpoints
+    def _frozen_prefixes(self) -> tuple[str, ...]:
+        return () if self.encoder.trainable else ("encoder.",)
+
+    def trainable_state_dict(self) -> dict[str, torch.Tensor]:
+        """Every tensor except the frozen encoder's (recorded by :meth:`encoder_reference`)."""
+        skip = self._frozen_prefixes()
+        return {k: v for k, v in self.state_dict().items() if not (skip and k.startswith(skip))}
+
+    def load_trainable_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Load :meth:`trainable_state_dict` output; missing or unexpected keys are an error."""
+        expected = set(self.trainable_state_dict())
+        missing, unexpected = sorted(expected - set(state)), sorted(set(state) - expected)
+        if missing or unexpected:
+            raise ValueError(
+                f"checkpoint does not fit this model: missing {missing[:8]}, unexpected {unexpected[:8]}"
+            )
+        self.load_state_dict(state, strict=False)
+
+    def encoder_reference(self) -> dict[str, str]:
+        """What the checkpoint records about the encoder instead of its frozen weights."""
+        ref = dict(self.encoder.reference())
+        ref["trainable"] = str(self.encoder.trainable)
+        return ref

@@ -1,0 +1,116 @@
+"""Height aggregation modes, the learned vertical head, the satellite projector, the semantic head.
+
+Height modes (``model.height_mode``, registry ``HEIGHT_MODES``), all returning
+``w [B, n, n, n_z]`` that is zero at invalid queries, used as ``F_BEV = sum_k w F_3D``:
+
+- ``radial`` (Geo-FG^2, GS-FG^2): ``w = ell`` (eq. radial-weight), no vertical head, **not**
+  renormalised over the heights;
+- ``uniform`` (Sem-FG^2): ``w = 1 / n_z`` at valid queries (the column mean, invalid heights
+  reading zero);
+- ``learned_softmax`` (FG^2-dagger, the FG^2 reference): a per-query head predicts a logit from
+  ``F_3D`` and a learned height embedding; softmax over the valid heights of each column.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from geosem.models.lifting import Lifter, LiftGrid
+from geosem.models.registry import HEIGHT_MODES
+
+
+class HeightAggregator(nn.Module):
+    """Base: ``weights(lifter, feat, lg, likelihood) -> w [B, n, n, n_z]``."""
+
+    needs_radial = False
+
+    def __init__(self, cfg_model: Any, channels: int) -> None:
+        super().__init__()
+
+    def weights(
+        self, lifter: Lifter, feat: torch.Tensor, lg: LiftGrid, likelihood: torch.Tensor | None
+    ) -> torch.Tensor:
+        raise NotImplementedError
+
+
+@HEIGHT_MODES.register("radial")
+class RadialWeights(HeightAggregator):
+    needs_radial = True
+
+    def weights(self, lifter, feat, lg, likelihood):
+        if likelihood is None:
+            raise ValueError("height_mode 'radial' needs the radial likelihood")
+        return likelihood
+
+
+@HEIGHT_MODES.register("uniform")
+class UniformWeights(HeightAggregator):
+    def weights(self, lifter, feat, lg, likelihood):
+        return lg.valid.to(feat.dtype) / lg.valid.shape[-1]
+
+
+@HEIGHT_MODES.register("learned_softmax")
+class LearnedSoftmaxWeights(HeightAggregator):
+    """Per-query logits ``MLP(LN(F_3D)) `` (+ height embedding); masked softmax over heights."""
+
+    def __init__(self, cfg_model: Any, channels: int) -> None:
+        super().__init__(cfg_model, channels)
+        hidden = int(cfg_model.vertical_hidden)
+        self.norm = nn.LayerNorm(channels)
+        self.fc1 = nn.Linear(channels, hidden)
+        self.height_emb = nn.Parameter(torch.zeros(int(cfg_model.grid.n_z), hidden))
+        nn.init.trunc_normal_(self.height_emb, std=0.02)
+        self.fc2 = nn.Linear(hidden, 1, bias=False)  # a bias would cancel in the softmax
+
+    def logits(self, f3d: torch.Tensor, k0: int, k1: int) -> torch.Tensor:
+        """``F_3D`` chunk ``[B, C, N, kc]`` of heights ``k0:k1`` -> logits ``[B, N, kc]``."""
+        x = self.fc1(self.norm(f3d.permute(0, 2, 3, 1))) + self.height_emb[k0:k1]
+        return self.fc2(F.gelu(x)).squeeze(-1)
+
+    def weights(self, lifter, feat, lg, likelihood):
+        logits = lifter.map_heights(feat, lg, self.logits)
+        logits = logits.masked_fill(~lg.valid, -1e9)
+        return logits.softmax(dim=-1) * lg.valid.to(logits.dtype)
+
+
+def build_height_aggregator(cfg_model: Any, channels: int) -> HeightAggregator:
+    return HEIGHT_MODES.get(str(cfg_model.height_mode), "model.height_mode")(cfg_model, channels)
+
+
+def l2_normalise(x: torch.Tensor, dim: int = 1) -> torch.Tensor:
+    return F.normalize(x, p=2.0, dim=dim, eps=1e-6)
+
+
+class SatelliteBranch(nn.Module):
+    """Encoder map ``[B, C, h, w]`` -> bilinear resize to ``n x n`` (align_corners=False, the whole
+    tile) -> per-cell MLP -> L2-normalised ``desc_sat [B, D, n, n]``."""
+
+    def __init__(self, channels: int, hidden: int, out_dim: int, n: int) -> None:
+        super().__init__()
+        self.n = int(n)
+        self.mlp = nn.Sequential(
+            nn.LayerNorm(channels), nn.Linear(channels, hidden), nn.GELU(), nn.Linear(hidden, out_dim)
+        )
+
+    def forward(self, feat: torch.Tensor) -> torch.Tensor:
+        x = F.interpolate(feat, size=(self.n, self.n), mode="bilinear", align_corners=False)
+        y = self.mlp(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+        return l2_normalise(y)
+
+
+class SemanticHead(nn.Module):
+    """Shared by both views: LayerNorm - Linear(D, 64) - GELU - Linear(64, classes)."""
+
+    def __init__(self, dim: int, hidden: int, classes: int) -> None:
+        super().__init__()
+        self.mlp = nn.Sequential(
+            nn.LayerNorm(dim), nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, classes)
+        )
+
+    def forward(self, desc: torch.Tensor) -> torch.Tensor:
+        """``[B, D, n, n]`` -> logits ``[B, classes, n, n]``."""
+        return self.mlp(desc.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)

@@ -1,0 +1,151 @@
+"""Inverse lifting (paper eq. inverse-lifting): sample the ground feature map at the camera
+projection of fixed metric 3-D queries ``q_ijk`` (``geosem.geometry.BEVGrid``, relative to
+the camera).
+
+All sampling grids are float32 and built once: per feature-map size for panoramas (cached),
+per batch for pinhole cameras (they depend on ``K``). Panoramas wrap at the seam: the feature
+map is padded circularly by one column on each side and ``u`` is remapped onto the padded map,
+so a query just past the seam interpolates between the last and the first column (FG^2's public
+code read zeros there). To keep memory bounded at paper size (1024 channels, 41x41x11) the
+weighted height sum samples ``lift_chunk`` heights at a time and, when gradients are needed,
+recomputes each chunk in backward instead of storing ``F_3D`` (``lift_checkpoint``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.utils.checkpoint import checkpoint
+
+from geosem.geometry import BEVGrid, EquirectCamera, PinholeCamera
+from geosem.geometry.cameras import wrap_u
+
+CAMERAS = ("equirect", "pinhole")
+
+
+@dataclass
+class LiftGrid:
+    """Where every query samples the (prepared) feature map."""
+
+    grid: torch.Tensor  # [B, n*n, n_z, 2] grid_sample coordinates, float32
+    valid: torch.Tensor  # [B, n, n, n_z] bool: the query projects into the image
+    wrap: bool  # panorama: pad the map circularly by one column before sampling
+
+
+def batch_camera(batch: dict) -> str:
+    """The one camera model of a batch (``batch["camera"]``: a str or a list of str)."""
+    cams = batch.get("camera", "equirect")
+    cams = [cams] if isinstance(cams, str) else list(cams)
+    kinds = sorted(set(cams))
+    if len(kinds) != 1 or kinds[0] not in CAMERAS:
+        raise ValueError(f"batch['camera'] must be one of {CAMERAS} for the whole batch, got {kinds}")
+    return kinds[0]
+
+
+class Lifter(nn.Module):
+    """Projects the query grid into a ground feature map and samples it."""
+
+    def __init__(self, grid: BEVGrid, chunk: int = 1, use_checkpoint: bool = True) -> None:
+        super().__init__()
+        self.bev = grid
+        self.chunk = max(1, int(chunk))
+        self.use_checkpoint = bool(use_checkpoint)
+        q = grid.queries()  # [n, n, n_z, 3] ground frame, metres
+        self.register_buffer("queries", q, persistent=False)
+        self.register_buffer("radius", q.norm(dim=-1), persistent=False)  # [n, n, n_z]
+        self._pano_cache: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    # ---------------------------------------------------------------- grids
+    def grid_for(self, batch: dict, feat_hw: tuple[int, int], batch_size: int) -> LiftGrid:
+        if batch_camera(batch) == "equirect":
+            grid, valid = self._pano_grid(feat_hw)
+            return LiftGrid(grid.expand(batch_size, -1, -1, -1), valid.expand(batch_size, -1, -1, -1), True)
+        return self._pinhole_grid(batch, feat_hw)
+
+    def _pano_grid(self, feat_hw: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+        key = (feat_hw, self.queries.device)
+        if key not in self._pano_cache:
+            n, n_z = self.bev.n, self.bev.n_z
+            uv, valid = EquirectCamera.project(self.queries.float())
+            w = feat_hw[1]
+            u = wrap_u(uv[..., 0]) * w / (w + 2)  # onto the map padded by one column each side
+            grid = torch.stack([u, uv[..., 1]], dim=-1).reshape(1, n * n, n_z, 2)
+            self._pano_cache[key] = (grid.contiguous(), valid[None])
+        return self._pano_cache[key]
+
+    def _pinhole_grid(self, batch: dict, feat_hw: tuple[int, int]) -> LiftGrid:
+        K = batch.get("K")
+        if K is None:
+            raise ValueError("pinhole batches need batch['K'] [B, 3, 3] (intrinsics at the grd size)")
+        img_h, img_w = batch["grd"].shape[-2:]
+        n, n_z = self.bev.n, self.bev.n_z
+        grids, valids = [], []
+        for K_b in K.float():
+            cam = PinholeCamera(K_b, int(img_h), int(img_w)).scaled(*feat_hw)
+            uv, valid = cam.project(self.queries.float())
+            g = torch.where(valid[..., None], cam.to_normalised(uv), torch.full_like(uv, -3.0))
+            grids.append(g.reshape(n * n, n_z, 2))
+            valids.append(valid)
+        return LiftGrid(torch.stack(grids), torch.stack(valids), False)
+
+    # ------------------------------------------------------------- sampling
+    @staticmethod
+    def prepare(feat: torch.Tensor, lg: LiftGrid) -> torch.Tensor:
+        """``[B, C, h, w]`` -> the map the grid addresses (``[B, C, h, w + 2]`` when wrapping)."""
+        return F.pad(feat, (1, 1, 0, 0), mode="circular") if lg.wrap else feat
+
+    @staticmethod
+    def sample(fmap: torch.Tensor, grid: torch.Tensor, wrap: bool) -> torch.Tensor:
+        """Prepared map ``[B, C, h, w']`` at ``grid [B, N, k, 2]`` -> ``[B, C, N, k]``."""
+        pad = "border" if wrap else "zeros"
+        return F.grid_sample(fmap, grid, mode="bilinear", padding_mode=pad, align_corners=False)
+
+    def lift(self, feat: torch.Tensor, lg: LiftGrid) -> torch.Tensor:
+        """``F_3D [B, C, n, n, n_z]`` (zero where a query is invalid)."""
+        out = self.sample(self.prepare(feat, lg), lg.grid, lg.wrap)
+        b, c = out.shape[:2]
+        out = out.reshape(b, c, self.bev.n, self.bev.n, self.bev.n_z)
+        return out * lg.valid[:, None].to(out.dtype)
+
+    def _chunks(self) -> list[tuple[int, int]]:
+        n_z = self.bev.n_z
+        return [(k, min(k + self.chunk, n_z)) for k in range(0, n_z, self.chunk)]
+
+    def _run(self, fn: Callable, *args: torch.Tensor, has_params: bool = False) -> torch.Tensor:
+        needs = torch.is_grad_enabled() and (has_params or any(a.requires_grad for a in args))
+        if self.use_checkpoint and needs:
+            return checkpoint(fn, *args, use_reentrant=False)
+        return fn(*args)
+
+    def weighted_sum(self, feat: torch.Tensor, lg: LiftGrid, w: torch.Tensor) -> torch.Tensor:
+        """Paper eq. height-aggregation: ``F_BEV = sum_k w_ijk F_3D(q_ijk)``: ``[B, C, n, n]``.
+
+        ``w`` ``[B, n, n, n_z]`` must already be zero at invalid queries.
+        """
+        fmap = self.prepare(feat, lg)
+        b, n = feat.shape[0], self.bev.n
+        w_flat = w.reshape(b, n * n, self.bev.n_z)
+
+        def part(fm: torch.Tensor, g: torch.Tensor, wk: torch.Tensor) -> torch.Tensor:
+            return torch.einsum("bcnk,bnk->bcn", self.sample(fm, g, lg.wrap), wk)
+
+        out = sum(
+            self._run(part, fmap, lg.grid[:, :, k0:k1], w_flat[:, :, k0:k1]) for k0, k1 in self._chunks()
+        )
+        return out.reshape(b, -1, n, n)
+
+    def map_heights(self, feat: torch.Tensor, lg: LiftGrid, fn: Callable) -> torch.Tensor:
+        """``fn(F_chunk [B, C, N, kc], k0, k1) -> [B, N, kc]`` over height chunks: ``[B, n, n, n_z]``."""
+        fmap = self.prepare(feat, lg)
+        outs = []
+        for k0, k1 in self._chunks():
+            def part(fm: torch.Tensor, g: torch.Tensor, k0: int = k0, k1: int = k1) -> torch.Tensor:
+                return fn(self.sample(fm, g, lg.wrap), k0, k1)
+
+            outs.append(self._run(part, fmap, lg.grid[:, :, k0:k1], has_params=True))
+        b, n = feat.shape[0], self.bev.n
+        return torch.cat(outs, dim=-1).reshape(b, n, n, self.bev.n_z)

@@ -1,0 +1,62 @@
+"""Ground BEV branch: input projection, planar self-attention / FFN blocks, 128-d projector.
+
+Every learned tensor is a registered parameter (FG^2's public code built its learned BEV
+queries with ``nn.Parameter(...).to(device)``, which returns a plain tensor: unregistered,
+untrained, unsaved). The 2-D position embedding here is an ``nn.Parameter`` attribute.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from geosem.models.heads import l2_normalise
+
+
+class PlanarBlock(nn.Module):
+    """Pre-norm transformer block over the ``n x n`` plane: ``x + MHSA(LN x)``, ``x + FFN(LN x)``."""
+
+    def __init__(self, dim: int, heads: int, ffn_ratio: float) -> None:
+        super().__init__()
+        if dim % heads:
+            raise ValueError(f"model.planar_dim={dim} must be divisible by model.planar_heads={heads}")
+        self.heads = heads
+        self.norm1 = nn.LayerNorm(dim)
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.attn_out = nn.Linear(dim, dim)
+        self.norm2 = nn.LayerNorm(dim)
+        hidden = int(round(dim * ffn_ratio))
+        self.ffn = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``[B, N, dim]`` -> ``[B, N, dim]``."""
+        b, n, d = x.shape
+        q, k, v = self.qkv(self.norm1(x)).view(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        a = F.scaled_dot_product_attention(q, k, v)  # [B, heads, N, d / heads]
+        x = x + self.attn_out(a.transpose(1, 2).reshape(b, n, d))
+        return x + self.ffn(self.norm2(x))
+
+
+class GroundBranch(nn.Module):
+    """``F_BEV [B, C, n, n]`` -> L2-normalised ``desc_grd [B, D, n, n]``."""
+
+    def __init__(
+        self, channels: int, n: int, dim: int, blocks: int, heads: int, ffn_ratio: float, out_dim: int
+    ) -> None:
+        super().__init__()
+        self.n = int(n)
+        self.inp = nn.Linear(channels, dim)
+        self.pos = nn.Parameter(torch.zeros(1, self.n * self.n, dim))  # learned 2-D position embedding
+        nn.init.trunc_normal_(self.pos, std=0.02)
+        self.blocks = nn.ModuleList([PlanarBlock(dim, heads, ffn_ratio) for _ in range(blocks)])
+        self.norm = nn.LayerNorm(dim)
+        self.proj = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, out_dim))
+
+    def forward(self, bev: torch.Tensor) -> torch.Tensor:
+        b, c, n, _ = bev.shape
+        x = self.inp(bev.flatten(2).transpose(1, 2)) + self.pos  # [B, n*n, dim]
+        for block in self.blocks:
+            x = block(x)
+        y = self.proj(self.norm(x)).transpose(1, 2).reshape(b, -1, n, n)
+        return l2_normalise(y)

@@ -1,0 +1,57 @@
+"""Registries of model components; an unknown name fails with the list of valid choices."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+
+class Registry:
+    """Maps names to builders: ``@ENCODERS.register("cnn_small")`` then ``ENCODERS.get(name)``."""
+
+    def __init__(self, kind: str) -> None:
+        self.kind = kind
+        self._items: dict[str, Callable[..., Any]] = {}
+
+    def register(self, name: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+        def deco(obj: Callable[..., Any]) -> Callable[..., Any]:
+            if name in self._items and self._items[name] is not obj:
+                raise ValueError(f"{self.kind} '{name}' is registered twice")
+            self._items[name] = obj
+            return obj
+
+        return deco
+
+    def get(self, name: str, key: str = "") -> Callable[..., Any]:
+        if name not in self._items:
+            where = f" ({key})" if key else ""
+            raise ValueError(f"unknown {self.kind} '{name}'{where}; known: {', '.join(self.names())}")
+        return self._items[name]
+
+    def names(self) -> list[str]:
+        return sorted(self._items)
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._items
+
+
+ENCODERS = Registry("encoder")  # name -> Encoder subclass, built as cls(cfg_encoder)
+HEIGHT_MODES = Registry("height mode")  # name -> HeightAggregator subclass
+BACKENDS = Registry("model backend")  # name -> model class, built as cls(cfg_model, cfg)
+
+
+def register_all() -> None:
+    """Import every module that registers components (transformers stays lazily imported)."""
+    import geosem.models.dinov2  # noqa: F401
+    import geosem.models.encoders  # noqa: F401
+    import geosem.models.fg2  # noqa: F401
+    import geosem.models.heads  # noqa: F401
+
+
+def build_model(cfg: Any):
+    """The model named by ``cfg.model.backend`` (``cfg`` is the full config or a ModelConfig)."""
+    register_all()
+
+    cfg_model = cfg.model if hasattr(cfg, "model") else cfg
+    full = cfg if hasattr(cfg, "model") else None
+    return BACKENDS.get(cfg_model.backend, "model.backend")(cfg_model, full)
