@@ -1,0 +1,38 @@
+"""``geosem synth``: generate a synthetic cross-view data set (VIGOR and KITTI layouts)."""
+
+from __future__ import annotations
+
+HELP = "generate the synthetic cross-view data set (VIGOR / KITTI layouts, exact targets)"
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--preset", default="demo", help="tiny | demo | bench (default: demo)")
+    parser.add_argument("--out", required=True, help="output folder (gets VIGOR/, KITTI/, synth_info.json)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--datasets", default="vigor,kitti", help="comma-separated: vigor,kitti")
+    parser.add_argument("--force", action="store_true", help="regenerate even if present")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    import sys
+
+    from geosem.data.synth.generate import _parse_datasets, generate, summary
+    from geosem.data.synth.presets import get_preset
+
+    try:
+        get_preset(args.preset)
+        _parse_datasets(args.datasets)
+    except ValueError as e:
+        print(f"geosem synth: {e}", file=sys.stderr)
+        return 2
+    info = generate(
+        args.preset,
+        args.out,
+        seed=args.seed,
+        datasets=args.datasets,
+        force=args.force,
+        progress=not args.no_progress,
+    )
+    print(summary(info))
+    return 0
