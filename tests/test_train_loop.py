@@ -13,8 +13,9 @@ from geosem.train.loop import BadStepLimit
 from geosem.train.state import check_resume_config, config_yaml
 from geosem.train.toy import ToyModel
 
-STEPS = ["train.max_steps=6", "train.val_every=-1", "train.ckpt_every=0", "run.deterministic=true",
-         "train.lr=0.01"]
+# 96 toy samples / 40 = 2 steps per epoch: the runs cross epoch boundaries, resume mid-epoch
+STEPS = ["train.global_batch=40", "train.max_steps=6", "train.val_every=-1", "train.ckpt_every=0",
+         "run.deterministic=true", "train.lr=0.01"]
 
 
 def _run(tmp, *extra, **kw):
@@ -116,8 +117,8 @@ def test_global_batch_that_cannot_divide_is_refused(tmp_path):
 
 
 def test_accumulation_matches_one_big_batch(tmp_path):
-    a, _ = _run(tmp_path / "a", "train.per_device_batch=4")
-    b, _ = _run(tmp_path / "b", "train.per_device_batch=1")
+    a, _ = _run(tmp_path / "a", "train.per_device_batch=40")
+    b, _ = _run(tmp_path / "b", "train.per_device_batch=10")
     assert b.plan.accumulation == 4
     for k, v in params(a).items():
         assert torch.allclose(v, params(b)[k], atol=1e-5), k

@@ -7,7 +7,6 @@ everything else goes to the real registries (``geosem.models.build_model``,
 
 from __future__ import annotations
 
-import inspect
 import math
 
 import torch
@@ -38,27 +37,12 @@ def build_dataset(cfg, split: str):
         from geosem.train.toy import ToyDataset
 
         return ToyDataset(split, seed=cfg.data.val_seed)
-    try:
-        from geosem.data import build_dataset as real_build
-    except ImportError as e:
-        raise RuntimeError("geosem.data.build_dataset is not available in this checkout; "
-                           "use data.dataset=toy for a harness smoke run") from e
-    params = inspect.signature(real_build).parameters
-    need = required_targets(cfg)
-    for name in ("need_targets", "targets"):
-        if name in params:
-            return real_build(cfg.data, split, **{name: need})
-    return real_build(cfg.data, split)
+    from geosem.data.build import build_dataset as real_build
+
+    return real_build(cfg.data, split, model_cfg=cfg.model, need_targets=required_targets(cfg))
 
 
 def collate_fn(cfg):
-    if cfg.data.dataset != "toy":
-        try:
-            from geosem.data import collate
-
-            return collate
-        except ImportError:
-            pass
     from geosem.data.sample import collate
 
     return collate

@@ -85,7 +85,8 @@ def _run_epochs(tr: Trainer, bar) -> int:
         tr.train_set.set_epoch(s.epoch)
         tr.loader.sampler.set_epoch(s.epoch, s.step_in_epoch)
         it = iter(tr.loader)
-        while s.step_in_epoch < tr.steps_per_epoch and s.global_step < tr.total_steps:
+        end = False
+        while not end and s.global_step < tr.total_steps:
             terms, bad, stop, data_s, compute_s = tr._step(it)
             s.global_step += 1
             s.step_in_epoch += 1
