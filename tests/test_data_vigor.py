@@ -135,3 +135,21 @@ def test_train_rolls_are_random_per_load(vroot):
     torch.manual_seed(0)
     yaws = {float(ds[0]["gt_yaw_deg"]) for _ in range(8)}
     assert len(yaws) > 1
+
+
+def test_dressd_is_vigor_layout_configured_by_cities_and_resolution(vroot):
+    from geosem.data.io import DataError
+
+    cfg = data_cfg(dataset="dressd", root=str(vroot), cities=["Seattle"], tile_zoom=18, orientation="known")
+    ds = build_dataset(cfg, "test")
+    m = ds.describe(0)
+    assert m.city == "Seattle" and len(ds) == 4
+    lat = tile_latlon(m.sat_rel.split("/")[-1])[0]
+    assert m.mpp_native == pytest.approx(mercator_mpp(lat, 18) * 640 / 128)  # no built-in table
+    ds = build_dataset(data_cfg(dataset="dressd", root=str(vroot), mpp_override=0.3), "test")
+    assert ds.describe(0).mpp_native == 0.3
+    with pytest.raises(DataError, match="needs data.train_cities and data.test_cities"):
+        build_dataset(data_cfg(dataset="dressd", root=str(vroot), area="cross"), "test")
+    cross = data_cfg(dataset="dressd", root=str(vroot), area="cross", train_cities=["Seattle"],
+                     test_cities=["NewYork"])
+    assert {it[0] for it in build_dataset(cross, "test").items} == {"NewYork"}
