@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import json
 import sys
-import textwrap
 
 import cv2
 import numpy as np
@@ -12,6 +10,7 @@ import pytest
 
 from geosem.cli import main
 from geosem.data import targets as T
+from geosem.teachers import tiny
 
 PANOS = ["NewYork/panorama/p0,40.7,-74.0,.jpg", "NewYork/panorama/p1,40.7,-74.0,.jpg",
          "Seattle/panorama/p2,47.6,-122.3,.jpg"]
@@ -64,85 +63,17 @@ def kitti(tmp_path):
 
 @pytest.fixture(scope="module")
 def dav2_weights(tmp_path_factory):
-    import torch
-    from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
-
-    torch.manual_seed(0)
-    cfg = DepthAnythingConfig(
-        backbone_config=Dinov2Config(hidden_size=32, num_hidden_layers=4, num_attention_heads=2,
-                                     intermediate_size=64, out_indices=[1, 2, 3, 4],
-                                     reshape_hidden_states=False),
-        reassemble_hidden_size=32, neck_hidden_sizes=[8, 16, 32, 32], fusion_hidden_size=16)
-    path = tmp_path_factory.mktemp("dav2")
-    DepthAnythingForDepthEstimation(cfg).save_pretrained(path)
-    return path
+    return tiny.save_tiny_dav2(tmp_path_factory.mktemp("dav2"))
 
 
 @pytest.fixture(scope="module")
 def sam3_weights(tmp_path_factory):
-    import torch
-    from tokenizers import Tokenizer, models, pre_tokenizers
-    from transformers import PreTrainedTokenizerFast, Sam3Config, Sam3Model
-    from transformers.models.sam3.configuration_sam3 import Sam3VisionConfig, Sam3ViTConfig
-
-    torch.manual_seed(0)
-    vit = Sam3ViTConfig(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2,
-                        image_size=224, patch_size=14, window_size=8, global_attn_indexes=[0, 1])
-    vis = Sam3VisionConfig(backbone_config=vit, fpn_hidden_size=32, scale_factors=[2.0, 1.0],
-                           backbone_feature_sizes=[[32, 32], [16, 16]])
-    small = dict(hidden_size=32, num_layers=1, num_attention_heads=2, intermediate_size=64)
-    cfg = Sam3Config(
-        vision_config=vis,
-        text_config=dict(vocab_size=1000, hidden_size=32, intermediate_size=64, projection_dim=32,
-                         num_hidden_layers=1, num_attention_heads=2, max_position_embeddings=32,
-                         bos_token_id=2, eos_token_id=3, pad_token_id=0),
-        geometry_encoder_config=small, detr_encoder_config=small,
-        detr_decoder_config=dict(small, num_queries=5),
-        mask_decoder_config=dict(hidden_size=32, num_upsampling_stages=2, num_attention_heads=2))
-    path = tmp_path_factory.mktemp("sam3")
-    Sam3Model(cfg).save_pretrained(path)
-    words = ["[PAD]", "[UNK]", "<s>", "</s>", "road", "sidewalk", "pavement", "parking", "lot",
-             "building", "house", "roof", "tree", "grass", "vegetation"]
-    tok = Tokenizer(models.WordLevel({w: i for i, w in enumerate(words)}, unk_token="[UNK]"))
-    tok.pre_tokenizer = pre_tokenizers.Whitespace()
-    PreTrainedTokenizerFast(tokenizer_object=tok, pad_token="[PAD]", unk_token="[UNK]").save_pretrained(path)
-    return path
-
-
-FAKE_DA2 = textwrap.dedent('''
-    import torch
-
-    class SphereViT(torch.nn.Module):
-        """A DA^2-like stand-in: images [B, 3, H, W] in [0, 1] -> distance [B, H, W] (P98 = 1)."""
-
-        def __init__(self, config):
-            super().__init__()
-            self.gain = float(config["gain"])
-            self.conv = torch.nn.Conv2d(3, 1, 3, padding=1)
-
-        def forward(self, images):
-            d = torch.exp(self.gain * self.conv(images))[:, 0].float()
-            return d / torch.quantile(d.flatten(1), 0.98, dim=1)[:, None, None]
-''')
+    return tiny.save_tiny_sam3(tmp_path_factory.mktemp("sam3"))
 
 
 @pytest.fixture
 def da2(tmp_path):
-    import torch
-    from safetensors.torch import save_file
-
-    src = tmp_path / "DA-2" / "src"
-    (src / "da2" / "model").mkdir(parents=True)
-    (src / "da2" / "__init__.py").write_text("")
-    (src / "da2" / "model" / "__init__.py").write_text("")
-    (src / "da2" / "model" / "spherevit.py").write_text(FAKE_DA2)
-    weights = tmp_path / "da2_weights"
-    weights.mkdir()
-    (weights / "config.json").write_text(json.dumps({"gain": 0.5}))
-    torch.manual_seed(0)
-    conv = torch.nn.Conv2d(3, 1, 3, padding=1)
-    state = {f"conv.{k}": v.contiguous() for k, v in conv.state_dict().items()}
-    save_file(state, str(weights / "model.safetensors"))
+    src, weights = tiny.save_fake_da2(tmp_path / "DA-2")
     yield src, weights
     for name in [m for m in sys.modules if m == "da2" or m.startswith("da2.")]:
         del sys.modules[name]
@@ -280,3 +211,52 @@ def test_bad_inputs(vigor, kitti, dav2_weights, sam3_weights, da2, tmp_path, mon
     assert "satellite_47.6_-122.3.png: cannot decode the image" in _err(capsys)
     assert _targets(vigor, *args, "--skip-bad") == 0  # the first tile was written before the failure
     assert "0 written, 1 already present, 1 unreadable" in capsys.readouterr().out
+
+
+@pytest.fixture(scope="module")
+def synth_vigor(tmp_path_factory):
+    synth = pytest.importorskip("geosem.data.synth")
+    out = tmp_path_factory.mktemp("synth")
+    synth.generate("tiny", out, seed=0, datasets=("vigor",), progress=False)
+    return out / "VIGOR"
+
+
+def test_scale_rule_on_the_renderers_exact_depth(synth_vigor):
+    """Relative depth = exact synthetic depth times an unknown factor -> metric depth back."""
+    from geosem.teachers.base import ImageMeta, TeacherOptions
+    from geosem.teachers.da2 import DA2Teacher
+    from geosem.teachers.walk import list_images
+
+    items = list_images("vigor", synth_vigor, "grd")[:4]
+    errs = []
+    for i, item in enumerate(items):
+        exact = T.read_target(synth_vigor / "targets", "grd_depth", item.meta.relpath)
+        ok = exact["valid"] > 0
+        k = 0.01 * (i + 1)
+        t = DA2Teacher.__new__(DA2Teacher)
+        t.opts = TeacherOptions(view="grd", camera="equirect", weights="", max_depth_m=1e3, cam_height_m=2.5)
+        t._rays = {}
+        t.relative_depth = lambda img, ok=ok, exact=exact, k=k: np.where(ok, exact["depth_m"], 1e6) * k
+        meta = ImageMeta(item.meta.relpath, "grd", "equirect", 2.5)
+        got = t.predict(np.zeros((*ok.shape, 3), np.uint8), meta)
+        d = got["grd_depth"]
+        both = ok & (d["valid"] > 0)
+        assert both.sum() > 0.9 * ok.sum()
+        errs.append(np.median(np.abs(d["depth_m"][both] - exact["depth_m"][both]) / exact["depth_m"][both]))
+    assert max(errs) < 0.02, errs
+
+
+def test_teacher_on_synthetic_set_beside_its_exact_targets(synth_vigor, dav2_weights, tmp_path, capsys):
+    args = _dav2_sat(dav2_weights)
+    assert _targets(synth_vigor, *args) == 2  # <root>/targets holds the synthetic-exact targets
+    assert "producer: 'synthetic-exact' != 'depth-anything-v2'" in capsys.readouterr().err
+    out = tmp_path / "teacher_targets"
+    assert _targets(synth_vigor, *args, "--targets-dir", str(out)) == 0
+    from geosem.teachers.walk import list_images
+
+    rels = [i.meta.relpath for i in list_images("vigor", synth_vigor, "sat")]
+    man = T.read_manifest(out, "sat_height")
+    assert man["n_files"] == len(rels) == 18
+    for rel in rels:
+        t = T.read_target(out, "sat_height", rel, expect_hash=man["config_hash"])
+        assert t["height"].shape == (512, 512)
