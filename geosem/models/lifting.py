@@ -124,11 +124,11 @@ class Lifter(nn.Module):
     def weighted_sum(self, feat: torch.Tensor, lg: LiftGrid, w: torch.Tensor) -> torch.Tensor:
         """Paper eq. height-aggregation: ``F_BEV = sum_k w_ijk F_3D(q_ijk)``: ``[B, C, n, n]``.
 
-        ``w`` ``[B, n, n, n_z]`` must already be zero at invalid queries.
+        ``w`` ``[B, n, n, n_z]``; invalid queries contribute nothing whatever their weight.
         """
         fmap = self.prepare(feat, lg)
         b, n = feat.shape[0], self.bev.n
-        w_flat = w.reshape(b, n * n, self.bev.n_z)
+        w_flat = (w * lg.valid.to(w.dtype)).reshape(b, n * n, self.bev.n_z)
 
         def part(fm: torch.Tensor, g: torch.Tensor, wk: torch.Tensor) -> torch.Tensor:
             return torch.einsum("bcnk,bnk->bcn", self.sample(fm, g, lg.wrap), wk)

@@ -1,0 +1,45 @@
+# CPU versions of the FG^2 ablation variants on the synthetic demo set (generated on first use):
+# the paper's protocol (cross-area, unknown orientation, beta 100, Adam 1e-4) at CPU sizes.
+# Departures from the paper, for CPU speed: cnn_small encoder (trained: a random frozen CNN is a
+# weak feature extractor), a 21 x 21 x 11 grid over the same +-35.5 m (pitch 3.55 m instead of
+# 1.775 m), two 64-wide planar blocks, 64-d descriptors, FP32 (CPU BF16 convolutions take a slow
+# path). Synthetic tiles cover the ground of a real 640-px VIGOR tile.
+run:
+  seed: 0
+  device: cpu
+data:
+  dataset: vigor
+  root: data_cache/synth_demo/VIGOR
+  synth_preset: demo
+  label_root: splits__corrected
+  area: cross
+  train_cities: [SynthA, SynthB]
+  test_cities: [SynthC, SynthD]
+  orientation: unknown
+  grd_size: [64, 128]  # -> 8 x 16 cnn_small features
+  sat_size: [128, 128]  # -> 16 x 16, resized to 21 x 21
+  num_workers: 1
+model:
+  backend: fg2
+  encoder: {name: cnn_small, channels: 64, trainable: true, imagenet_norm: true, init_seed: 0}
+  grid: {n: 21, extent: 35.5, n_z: 11, z_min: -10.0, z_max: 10.0}
+  radial_bins: 64
+  radial_max_m: 35.0
+  radial_hidden: 64
+  planar_blocks: 2
+  planar_heads: 4
+  planar_dim: 64
+  descriptor_dim: 64
+  sat_hidden: 128
+  vertical_hidden: 32
+  num_correspondences: 256
+loss:
+  beta: 100.0
+train:
+  global_batch: 8
+  epochs: 25
+  lr: 1.0e-4
+  weight_decay: 0.0
+  mixed_precision: "no"
+eval:
+  batch_size: 8
