@@ -137,9 +137,15 @@ def resize_map(arr: np.ndarray, out_hw: tuple[int, int], kind: str) -> np.ndarra
     """Resize a target map ``[H, W]`` or ``[C, H, W]`` to ``out_hw``.
 
     ``kind``: ``nearest`` (masks and depth: no invented values across edges, pixel-centre
-    consistent ``INTER_NEAREST_EXACT``), ``area`` (continuous values and soft classes).
+    consistent ``INTER_NEAREST_EXACT``), ``area`` (continuous values and soft classes; returns
+    float32). A ``[C, H, W]`` map that shrinks is area-averaged by torch in its own layout and
+    dtype (float16 included): no channel-last copy, no full-size float32 copy.
     """
     interp = {"nearest": cv2.INTER_NEAREST_EXACT, "area": cv2.INTER_AREA}[kind]
+    if kind == "area":
+        if arr.ndim == 3 and arr.shape[1] >= out_hw[0] and arr.shape[2] >= out_hw[1]:
+            return _area_chw(arr, out_hw)
+        arr = arr.astype(np.float32, copy=False)
     if arr.shape[-2:] == tuple(out_hw):
         return arr
     if arr.ndim == 2:
@@ -149,6 +155,15 @@ def resize_map(arr: np.ndarray, out_hw: tuple[int, int], kind: str) -> np.ndarra
     if out.ndim == 2:
         out = out[..., None]
     return np.ascontiguousarray(np.moveaxis(out, -1, 0))
+
+
+def _area_chw(arr: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
+    import torch
+
+    t = torch.from_numpy(np.ascontiguousarray(arr))[None]
+    if tuple(arr.shape[1:]) != tuple(out_hw):
+        t = torch.nn.functional.adaptive_avg_pool2d(t, out_hw)
+    return t[0].float().numpy()
 
 
 def worker_init(worker_id: int = 0) -> None:

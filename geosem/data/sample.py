@@ -195,18 +195,19 @@ class CrossViewDataset(torch.utils.data.Dataset):
     def _attach_targets(self, out: dict, m: SampleMeta) -> None:
         if "grd_depth" in self.need_targets:
             d = self._read_target("grd_depth", m.grd_rel)
-            valid = resize_map(d["valid"].astype(np.uint8), self.grd_hw, "nearest")
-            depth = resize_map(d["depth_m"].astype(np.float32), self.grd_hw, "nearest") * (valid > 0)
+            valid = resize_map(d["valid"].astype(np.uint8, copy=False), self.grd_hw, "nearest")
+            depth = resize_map(d["depth_m"].astype(np.float32, copy=False), self.grd_hw, "nearest")
+            depth = depth * (valid > 0)
             out["tgt_grd_depth"] = torch.from_numpy(self._roll(depth, m))
             out["tgt_grd_depth_valid"] = torch.from_numpy(self._roll(valid > 0, m))
         if "grd_sem" in self.need_targets:
-            p = self._read_target("grd_sem", m.grd_rel)["probs"].astype(np.float32)
+            p = self._read_target("grd_sem", m.grd_rel)["probs"]
             out["tgt_grd_sem"] = torch.from_numpy(self._roll(resize_map(p, self.grd_hw, "area"), m))
         if "sat_height" in self.need_targets:
-            h = self._read_target("sat_height", m.sat_rel)["height"].astype(np.float32)
+            h = self._read_target("sat_height", m.sat_rel)["height"]
             out["tgt_sat_height"] = torch.from_numpy(self._sat_map(h, m))
         if "sat_sem" in self.need_targets:
-            p = self._read_target("sat_sem", m.sat_rel)["probs"].astype(np.float32)
+            p = self._read_target("sat_sem", m.sat_rel)["probs"]
             out["tgt_sat_sem"] = torch.from_numpy(self._sat_map(p, m))
 
     @staticmethod
