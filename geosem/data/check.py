@@ -112,11 +112,13 @@ class Report:
 def _describe_all(ds, split: str, rep: Report) -> list:
     """``(meta | None)`` per sample; val/test use the loader's fixed draws, train a seeded one."""
     import numpy as np
+    from tqdm import tqdm
 
     from geosem.data.io import DataError
 
     metas = []
-    for i in range(len(ds)):
+    for i in tqdm(range(len(ds)), desc=f"{split} labels", unit="sample", disable=len(ds) < 2000,
+                  file=sys.stderr):
         rng = np.random.default_rng([int(ds.cfg.eval_seed), i]) if ds.random_per_load else None
         try:
             metas.append(ds.describe(i, rng))
