@@ -261,3 +261,19 @@ def test_cli_rejects_unknown_preset(tmp_path, capsys):
 
     assert main(["synth", "--preset", "huge", "--out", str(tmp_path)]) == 2
     assert "known: tiny, demo, bench" in capsys.readouterr().err
+
+
+def test_regeneration_clears_only_own_folders(tmp_path):
+    from geosem.data.synth.generate import _fresh_root
+
+    own = tmp_path / "VIGOR"
+    _fresh_root(own)
+    (own / "stale.jpg").write_bytes(b"x")
+    _fresh_root(own)
+    assert not (own / "stale.jpg").exists() and (own / ".geosem_synth").is_file()
+    foreign = tmp_path / "KITTI"
+    foreign.mkdir()
+    (foreign / "real.png").write_bytes(b"x")
+    with pytest.raises(ValueError, match="not written by `geosem synth`"):
+        _fresh_root(foreign)
+    assert (foreign / "real.png").exists()

@@ -17,7 +17,7 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     import sys
 
-    from geosem.data.synth.generate import _parse_datasets, generate, summary
+    from geosem.data.synth.generate import SynthOutputError, _parse_datasets, generate, summary
     from geosem.data.synth.presets import get_preset
 
     try:
@@ -26,13 +26,17 @@ def run(args) -> int:
     except ValueError as e:
         print(f"geosem synth: {e}", file=sys.stderr)
         return 2
-    info = generate(
-        args.preset,
-        args.out,
-        seed=args.seed,
-        datasets=args.datasets,
-        force=args.force,
-        progress=not args.no_progress,
-    )
+    try:
+        info = generate(
+            args.preset,
+            args.out,
+            seed=args.seed,
+            datasets=args.datasets,
+            force=args.force,
+            progress=not args.no_progress,
+        )
+    except SynthOutputError as e:
+        print(f"geosem synth: {e}", file=sys.stderr)
+        return 2
     print(summary(info))
     return 0

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from pathlib import Path
 
 from geosem.data.synth.presets import SYNTH_VERSION, get_preset
 
 INFO = "synth_info.json"
+MARKER = ".geosem_synth"
+ROOTS = {"vigor": "VIGOR", "kitti": "KITTI"}
 DATASETS = ("vigor", "kitti")
 
 
@@ -19,6 +22,23 @@ def _parse_datasets(datasets) -> tuple[str, ...]:
     if bad or not datasets:
         raise ValueError(f"unknown datasets {bad or datasets!r}; choose from {', '.join(DATASETS)}")
     return tuple(d for d in DATASETS if d in datasets)
+
+
+class SynthOutputError(ValueError):
+    """The output folder cannot be written (it holds data this generator did not make)."""
+
+
+def _fresh_root(root: Path) -> None:
+    """Empty a data-set folder this generator made before (marker file); refuse foreign ones."""
+    marker = root / MARKER
+    if root.exists() and any(root.iterdir()):
+        if not marker.is_file():
+            raise SynthOutputError(
+                f"{root} exists and was not written by `geosem synth`; choose another --out"
+            )
+        shutil.rmtree(root)
+    root.mkdir(parents=True, exist_ok=True)
+    marker.write_text("written by geosem synth; regenerating deletes this folder\n", encoding="utf-8")
 
 
 def existing_info(out: str | Path) -> dict | None:
@@ -63,6 +83,8 @@ def generate(
         return info
     out.mkdir(parents=True, exist_ok=True)
     (out / INFO).unlink(missing_ok=True)
+    for name in sets:
+        _fresh_root(out / ROOTS[name])
     total = (vigor.n_items(p) if "vigor" in sets else 0) + (kitti.n_items(p) if "kitti" in sets else 0)
     t0 = time.time()
     info = {"preset": preset, "seed": int(seed), "version": SYNTH_VERSION, "datasets": list(sets)}
@@ -90,7 +112,9 @@ def summary(info: dict) -> str:
     if "kitti" in info:
         k = info["kitti"]
         lines.append(
-            f"  KITTI: {k['frames']} frames, image {k['image_hw']}, satmap {k['sat_px']} px"
+            "  KITTI: "
+            + ", ".join(f"{n} {name.split('_')[0]}" for name, n in sorted(k["frames"].items()))
+            + f" frames, image {k['image_hw']}, satmap {k['sat_px']} px"
             f" at {k['sat_mpp']:.5f} m/px"
         )
     return "\n".join(lines)

@@ -212,7 +212,7 @@ def paint_city(style: CityStyle, frame, rng: np.random.Generator) -> dict:
     shape = (frame.ny, frame.nx)
     res = frame.res
     tex = 0.10 * value_noise(shape, 0.5 / res, rng) + 0.06 * value_noise(shape, 6.0 / res, rng)
-    tex += np.where(p.cls == VEGETATION, 0.18, 0.04) * value_noise(shape, 1.0, rng)
+    tex += np.where(p.cls == VEGETATION, 0.18, 0.015) * value_noise(shape, 1.0, rng)
     p.albedo = np.clip(p.albedo * (1.0 + tex[..., None]), 0.0, 1.0).astype(np.float32)
     facades = {k: np.asarray(v, np.float32) for k, v in tab.items()}
     return {

@@ -214,6 +214,7 @@ PRESETS: dict[str, Preset] = {
             20,
             (96, 320),
             128,
+            supersample=1,  # keeps generation near a minute on 2 cores
         ),
         Preset(
             "bench",

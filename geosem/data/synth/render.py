@@ -59,7 +59,11 @@ def _facade_colour(world: World, hits: Hits) -> np.ndarray:
 
 def colour_hits(world: World, hits: Hits, dirs: np.ndarray) -> np.ndarray:
     """Linear RGB ``[H, W, 3]`` in [0, 1] of every ray."""
-    lit_top = world.lit[hits.iy, hits.ix]
+    import cv2
+
+    row, col = world.frame.continuous(hits.xyz[..., 0], hits.xyz[..., 1])
+    mx, my = (col - 0.5).astype(np.float32), (row - 0.5).astype(np.float32)
+    lit_top = cv2.remap(world.lit, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     lambert = np.clip(hits.normal_xy @ world.sun[:2].astype(np.float32), 0, 1)[..., None]
     side_shade = 0.5 + 0.5 * lambert
     side_rgb = world.albedo[hits.iy, hits.ix] * 0.8
