@@ -10,6 +10,8 @@ $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[dev,models]'
+	# deepspeed is an sdist that imports torch to build: without build isolation it installs in seconds
+	DS_BUILD_OPS=0 $(BIN)/pip install -q --no-build-isolation 'deepspeed>=0.15' || echo 'deepspeed not installed: its smoke test is skipped'
 	touch $(STAMP)
 
 setup: $(STAMP)
