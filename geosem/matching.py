@@ -50,34 +50,45 @@ def dual_softmax(
     return p[:, :ns, :ng] * mask[:, :ns, :ng]
 
 
-def gumbel_topk(prob: torch.Tensor, num: int, generator: torch.Generator | None = None) -> torch.Tensor:
+def inverse_prob(prob: torch.Tensor) -> torch.Tensor:
+    """``1 / p`` where ``p > 0``, ``+inf`` elsewhere (precompute it to draw from ``p`` often)."""
+    p = prob.detach()
+    return torch.where(p > 0, 1.0 / p, torch.full_like(p, float("inf")))
+
+
+def gumbel_topk(
+    prob: torch.Tensor, num: int, generator: torch.Generator | None = None,
+    inv_prob: torch.Tensor | None = None,
+) -> torch.Tensor:
     """Indices ``[B, num]`` drawn without replacement from ``prob [B, M]`` (>= 0, any scale).
 
-    Exponential-race form of the Gumbel-top-k trick: the ``num`` largest ``p / E`` with
-    ``E ~ Exp(1)`` are a sample without replacement proportional to ``p``. Entries with
-    ``p == 0`` are only returned once every positive entry has been drawn.
+    Gumbel-top-k in the Efraimidis-Spirakis form: the ``num`` largest keys ``log(U) / p``
+    (``U ~ U[0, 1)``; equivalently ``U^(1/p)``, or ``log p + Gumbel``) are a sample without
+    replacement proportional to ``p``. Entries with ``p == 0`` get the key ``-inf`` and are only
+    returned once every positive entry has been drawn. ``inv_prob`` (:func:`inverse_prob`)
+    saves one pass when the same ``prob`` is sampled repeatedly (RANSAC rounds).
     """
     b, m = prob.shape
     if not 0 < num <= m:
         raise ValueError(f"cannot draw {num} entries without replacement from {m}")
-    p = prob.detach()
-    e = torch.empty_like(p).exponential_(generator=generator)
-    keys = torch.where(p > 0, p / e, torch.full_like(p, -1.0))
+    inv = inverse_prob(prob) if inv_prob is None else inv_prob
+    keys = torch.empty_like(inv).uniform_(generator=generator).log_().mul_(inv)
     return keys.topk(num, dim=1, sorted=False).indices
 
 
 def sample_correspondences(
-    P: torch.Tensor, num: int = 1024, generator: torch.Generator | None = None
+    P: torch.Tensor, num: int = 1024, generator: torch.Generator | None = None,
+    inv_P: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Draw ``num`` cell pairs without replacement with probability ``P [B, Ns, Ng]``.
 
     Returns ``idx_s [B, num]``, ``idx_g [B, num]`` (flat cell indices) and ``weight [B, num]``,
     the ``P`` value of each pair (differentiable w.r.t. ``P``). When a sample has fewer than
     ``num`` non-zero entries the remaining draws are arbitrary zero-probability pairs whose
-    weight is exactly 0.
+    weight is exactly 0. ``inv_P``: :func:`inverse_prob` of ``P`` flattened to ``[B, Ns * Ng]``.
     """
     b, ns, ng = P.shape
     flat = P.reshape(b, ns * ng)
-    idx = gumbel_topk(flat, num, generator)
+    idx = gumbel_topk(flat, num, generator, inv_P)
     weight = flat.gather(1, idx)
     return idx // ng, idx % ng, weight

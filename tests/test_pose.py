@@ -135,3 +135,15 @@ def test_sat_cell_centres_match_the_canvas_per_sample():
         ref = SatelliteCanvas(64, 64, mpp).cell_centres_m(8).reshape(-1, 2)
         assert torch.allclose(xy[b], ref, atol=1e-5)
     assert math.isclose(float(xy[1, 0, 0]), -(32 - 4) * 1.25, abs_tol=1e-5)
+
+
+def test_gemm_residuals_match_the_direct_formula():
+    from geosem.pose.ransac import residuals, squared_residuals_gemm
+
+    gen = torch.Generator().manual_seed(3)
+    T = SE2.from_yaw_t(torch.rand(6, generator=gen) * 360, torch.randn(6, 2, generator=gen) * 10)
+    R, t = T.R.reshape(2, 3, 2, 2), T.t.reshape(2, 3, 2)
+    g, s = torch.randn(2, 50, 2, generator=gen) * 30, torch.randn(2, 50, 2, generator=gen) * 30
+    direct = residuals(R, t, g, s)
+    assert torch.allclose(torch.sqrt(squared_residuals_gemm(R, t, g, s)), direct, atol=5e-2)
+    assert torch.allclose(squared_residuals_gemm(R, t, g, s), direct**2, rtol=1e-4, atol=2e-2)

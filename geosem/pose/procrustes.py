@@ -33,13 +33,14 @@ def cross_covariance_terms(
     """
     w_tot = c.sum(-1)
     w_safe = torch.where(w_tot > eps, w_tot, torch.ones_like(w_tot))
-    g_bar = torch.einsum("...n,...nk->...k", c, g) / w_safe[..., None]
-    s_bar = torch.einsum("...n,...nk->...k", c, s) / w_safe[..., None]
-    gc = g - g_bar[..., None, :]
-    sc = s - s_bar[..., None, :]
-    a = (c * (sc[..., 0] * gc[..., 0] + sc[..., 1] * gc[..., 1])).sum(-1)
-    b = (c * (sc[..., 0] * gc[..., 1] - sc[..., 1] * gc[..., 0])).sum(-1)
-    return g_bar, s_bar, a, b, w_tot
+    gx, gy, sx, sy = g[..., 0], g[..., 1], s[..., 0], s[..., 1]  # per component: [..., N] ops only
+    gbx, gby = (c * gx).sum(-1) / w_safe, (c * gy).sum(-1) / w_safe
+    sbx, sby = (c * sx).sum(-1) / w_safe, (c * sy).sum(-1) / w_safe
+    gx, gy = gx - gbx[..., None], gy - gby[..., None]
+    sx, sy = sx - sbx[..., None], sy - sby[..., None]
+    a = (c * (sx * gx + sy * gy)).sum(-1)
+    b = (c * (sx * gy - sy * gx)).sum(-1)
+    return torch.stack([gbx, gby], -1), torch.stack([sbx, sby], -1), a, b, w_tot
 
 
 def procrustes_rt(

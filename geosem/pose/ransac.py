@@ -19,7 +19,7 @@ from __future__ import annotations
 import torch
 
 from geosem.geometry import SE2
-from geosem.matching import sample_correspondences
+from geosem.matching import inverse_prob, sample_correspondences
 from geosem.pose.procrustes import procrustes_rt
 
 
@@ -42,8 +42,29 @@ def distinct_triplets(
 
 def residuals(R: torch.Tensor, t: torch.Tensor, g: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
     """``||s - (R g + t)||`` for ``R [B, H, 2, 2]``, ``t [B, H, 2]``, ``g, s [B, M, 2]`` -> ``[B, H, M]``."""
-    pred = torch.einsum("bhij,bmj->bhmi", R, g) + t[:, :, None, :]
-    return (s[:, None] - pred).norm(dim=-1)
+    gx, gy = g[:, None, :, 0], g[:, None, :, 1]
+    dx = s[:, None, :, 0] - (R[..., 0, 0, None] * gx + R[..., 0, 1, None] * gy + t[..., 0, None])
+    dy = s[:, None, :, 1] - (R[..., 1, 0, None] * gx + R[..., 1, 1, None] * gy + t[..., 1, None])
+    return torch.sqrt(dx * dx + dy * dy)
+
+
+def squared_residuals_gemm(
+    R: torch.Tensor, t: torch.Tensor, g: torch.Tensor, s: torch.Tensor
+) -> torch.Tensor:
+    """``||s - (R g + t)||^2`` as one batched matrix product: ``[B, H, M]``.
+
+    With ``R = [[c, n], [-n, c]]`` and ``u = R^T t``: ``|s|^2 + |g|^2 + |t|^2 - 2 c A - 2 n B
+    - 2 t.s + 2 u.g``, where ``A = s.g`` and ``B = s_x g_y - s_y g_x`` depend on the match only.
+    Rounding error is about ``1e-7 (|s|^2 + |g|^2)`` (~1e-3 m^2 at 70 m), fine for scoring.
+    """
+    sx, sy, gx, gy = s[..., 0], s[..., 1], g[..., 0], g[..., 1]
+    feats = torch.stack([sx * sx + sy * sy + gx * gx + gy * gy, torch.ones_like(sx), sx * gx + sy * gy,
+                         sx * gy - sy * gx, sx, sy, gx, gy], dim=1)  # [B, 8, M]
+    c, n = R[..., 0, 0], R[..., 0, 1]
+    u = torch.einsum("bhji,bhj->bhi", R, t)
+    coef = torch.stack([torch.ones_like(c), (t * t).sum(-1), -2 * c, -2 * n, -2 * t[..., 0], -2 * t[..., 1],
+                        2 * u[..., 0], 2 * u[..., 1]], dim=-1)  # [B, H, 8]
+    return torch.bmm(coef, feats).clamp_min(0.0)
 
 
 def _gather_points(xy: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -62,8 +83,8 @@ def _round_hypotheses(g, s, w, hypotheses, threshold_m, generator):
     ones = torch.ones_like(tri, dtype=g.dtype)
     R, t, ok = procrustes_rt(_gather_points(g, tri), _gather_points(s, tri), ones)
     ok = ok & (live.gather(1, tri.reshape(b, -1)).reshape(tri.shape) > 0).all(-1)
-    res = residuals(R, t, g, s)
-    score = (torch.sigmoid((5.0 / threshold_m) * (threshold_m - res)) * live[:, None]).sum(-1)
+    res = torch.sqrt(squared_residuals_gemm(R, t, g, s))
+    score = torch.bmm(torch.sigmoid((5.0 / threshold_m) * (threshold_m - res)), live[:, :, None])[..., 0]
     score = torch.where(ok, score, torch.full_like(score, -1.0))
     best, h = score.max(dim=1)
     R_best = R.gather(1, h[:, None, None, None].expand(-1, 1, 2, 2))[:, 0]
@@ -107,8 +128,9 @@ def ransac_pose(
     R, t = best.R, best.t
     keep_g = torch.zeros(b, matches, 2, device=P.device)
     keep_s, keep_w = torch.zeros_like(keep_g), torch.zeros(b, matches, device=P.device)
+    inv_P = inverse_prob(P.reshape(b, ns * ng))
     for _ in range(rounds):
-        idx_s, idx_g, w = sample_correspondences(P, matches, generator)
+        idx_s, idx_g, w = sample_correspondences(P, matches, generator, inv_P)
         g, s = _gather_points(xy_grd, idx_g), _gather_points(xy_sat, idx_s)
         R_r, t_r, score = _round_hypotheses(g, s, w, hypotheses, threshold_m, generator)
         up = score > best_score
