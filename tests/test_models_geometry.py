@@ -118,6 +118,23 @@ def test_radial_likelihood_over_the_query_grid():
     assert (ell[r > max_m] == 0).all() and (r > max_m).any()
 
 
+def test_auto_chunks_follow_the_memory_budget(monkeypatch):
+    import geosem.models.lifting as lifting
+
+    grid = BEVGrid(n=9, n_z=5)
+    feat = torch.randn(2, 3, 4, 8)
+    assert Lifter(grid)._chunks(feat) == [(0, 5)]
+    monkeypatch.setattr(lifting, "CHUNK_BUDGET", 2 * 3 * 81 * 2)  # two heights per chunk
+    auto = Lifter(grid)
+    assert auto._chunks(feat) == [(0, 2), (2, 4), (4, 5)]
+    lg = auto.grid_for(PANO, (4, 8), 2)
+    w = torch.rand(2, 9, 9, 5)
+    dense = torch.einsum("bcijk,bijk->bcij", auto.lift(feat, lg), w)
+    torch.testing.assert_close(auto.weighted_sum(feat, lg, w), dense)
+    with pytest.raises(ValueError, match="lift_chunk"):
+        Lifter(grid, chunk=-1)
+
+
 def test_chunked_checkpointed_sum_equals_dense():
     grid = BEVGrid(n=9, n_z=5)
     feat = torch.randn(2, 3, 4, 8)

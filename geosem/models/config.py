@@ -50,5 +50,5 @@ class ModelConfig:
     vertical_hidden: int = 64  # width of the learned_softmax per-query height head
     planar_ffn_ratio: float = 4.0  # FFN width / planar_dim
     sat_hidden: int = 256  # hidden width of the satellite projector MLP
-    lift_chunk: int = 1  # query heights sampled per chunk (memory: one chunk of F_3D at a time)
+    lift_chunk: int = 0  # query heights sampled per chunk; 0 = auto (a chunk of F_3D <= 256 MB fp32)
     lift_checkpoint: bool = True  # recompute sampled chunks in backward instead of storing F_3D

@@ -85,7 +85,10 @@ class GSFG2(nn.Module):
 
     def radial_outputs(self, feats: dict[str, Any], lg) -> dict[str, torch.Tensor]:
         """Radial head maps and the likelihood ``ell [B, n, n, n_z]`` (zero at invalid queries)."""
-        r = self.radial(feats["radial_feats"], wrap=lg.wrap)
+        return self.likelihood(self.radial(feats["radial_feats"], wrap=lg.wrap), lg)
+
+    def likelihood(self, r: dict[str, torch.Tensor], lg) -> dict[str, torch.Tensor]:
+        """Eq. radial-weight: radial head outputs ``r`` sampled at ``pi(q)`` -> ``ell``."""
         maps = torch.cat([torch.sigmoid(r["surface_logit"]), r["radial_probs"]], dim=1)
         sampled = self.lifter.lift(maps, lg)  # [B, 1 + R, n, n, n_z]
         b, n, n_z = sampled.shape[0], self.grid.n, self.grid.n_z

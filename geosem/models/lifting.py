@@ -7,8 +7,11 @@ per batch for pinhole cameras (they depend on ``K``). Panoramas wrap at the seam
 map is padded circularly by one column on each side and ``u`` is remapped onto the padded map,
 so a query just past the seam interpolates between the last and the first column (FG^2's public
 code read zeros there). To keep memory bounded at paper size (1024 channels, 41x41x11) the
-weighted height sum samples ``lift_chunk`` heights at a time and, when gradients are needed,
-recomputes each chunk in backward instead of storing ``F_3D`` (``lift_checkpoint``).
+weighted height sum samples ``lift_chunk`` heights at a time (0 = auto: as many as keep one
+chunk of ``F_3D`` under :data:`CHUNK_BUDGET` float32 elements, 256 MB) and, when there is more
+than one chunk and gradients are needed, recomputes each chunk in backward instead of storing
+``F_3D`` (``lift_checkpoint``). One chunk (the CPU configs, paper size at batch <= 3) is a
+single ``grid_sample`` call: per-height calls cost about 5x more at small sizes.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from geosem.geometry import BEVGrid, EquirectCamera, PinholeCamera
 from geosem.geometry.cameras import wrap_u
 
 CAMERAS = ("equirect", "pinhole")
+CHUNK_BUDGET = 64 * 2**20  # float32 elements of F_3D per chunk in auto mode (256 MB)
 
 
 @dataclass
@@ -49,10 +53,12 @@ def batch_camera(batch: dict) -> str:
 class Lifter(nn.Module):
     """Projects the query grid into a ground feature map and samples it."""
 
-    def __init__(self, grid: BEVGrid, chunk: int = 1, use_checkpoint: bool = True) -> None:
+    def __init__(self, grid: BEVGrid, chunk: int = 0, use_checkpoint: bool = True) -> None:
         super().__init__()
+        if int(chunk) < 0:
+            raise ValueError(f"model.lift_chunk must be >= 0 (0 = auto), got {chunk}")
         self.bev = grid
-        self.chunk = max(1, int(chunk))
+        self.chunk = int(chunk)
         self.use_checkpoint = bool(use_checkpoint)
         q = grid.queries()  # [n, n, n_z, 3] ground frame, metres
         self.register_buffer("queries", q, persistent=False)
@@ -111,13 +117,17 @@ class Lifter(nn.Module):
         out = out.reshape(b, c, self.bev.n, self.bev.n, self.bev.n_z)
         return out * lg.valid[:, None].to(out.dtype)
 
-    def _chunks(self) -> list[tuple[int, int]]:
+    def _chunks(self, feat: torch.Tensor) -> list[tuple[int, int]]:
         n_z = self.bev.n_z
-        return [(k, min(k + self.chunk, n_z)) for k in range(0, n_z, self.chunk)]
+        per_height = feat.shape[0] * feat.shape[1] * self.bev.n**2
+        size = self.chunk or max(1, CHUNK_BUDGET // per_height)
+        return [(k, min(k + size, n_z)) for k in range(0, n_z, size)]
 
-    def _run(self, fn: Callable, *args: torch.Tensor, has_params: bool = False) -> torch.Tensor:
+    def _run(
+        self, fn: Callable, *args: torch.Tensor, has_params: bool = False, many: bool = True
+    ) -> torch.Tensor:
         needs = torch.is_grad_enabled() and (has_params or any(a.requires_grad for a in args))
-        if self.use_checkpoint and needs:
+        if self.use_checkpoint and needs and many:
             return checkpoint(fn, *args, use_reentrant=False)
         return fn(*args)
 
@@ -133,8 +143,10 @@ class Lifter(nn.Module):
         def part(fm: torch.Tensor, g: torch.Tensor, wk: torch.Tensor) -> torch.Tensor:
             return torch.einsum("bcnk,bnk->bcn", self.sample(fm, g, lg.wrap), wk)
 
+        chunks = self._chunks(feat)
         out = sum(
-            self._run(part, fmap, lg.grid[:, :, k0:k1], w_flat[:, :, k0:k1]) for k0, k1 in self._chunks()
+            self._run(part, fmap, lg.grid[:, :, k0:k1], w_flat[:, :, k0:k1], many=len(chunks) > 1)
+            for k0, k1 in chunks
         )
         return out.reshape(b, -1, n, n)
 
@@ -142,10 +154,12 @@ class Lifter(nn.Module):
         """``fn(F_chunk [B, C, N, kc], k0, k1) -> [B, N, kc]`` over height chunks: ``[B, n, n, n_z]``."""
         fmap = self.prepare(feat, lg)
         outs = []
-        for k0, k1 in self._chunks():
+        chunks = self._chunks(feat)
+        for k0, k1 in chunks:
             def part(fm: torch.Tensor, g: torch.Tensor, k0: int = k0, k1: int = k1) -> torch.Tensor:
                 return fn(self.sample(fm, g, lg.wrap), k0, k1)
 
-            outs.append(self._run(part, fmap, lg.grid[:, :, k0:k1], has_params=True))
+            grid = lg.grid[:, :, k0:k1]
+            outs.append(self._run(part, fmap, grid, has_params=True, many=len(chunks) > 1))
         b, n = feat.shape[0], self.bev.n
         return torch.cat(outs, dim=-1).reshape(b, n, n, self.bev.n_z)

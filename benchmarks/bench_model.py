@@ -1,0 +1,230 @@
+"""GS-FG^2 forward / backward time per stage and peak memory (CPU RSS), printed as a table.
+
+    python benchmarks/bench_model.py                      # both cases, batch 1 at paper size
+    python benchmarks/bench_model.py --case paper --batch 3 --repeats 2
+    python benchmarks/bench_model.py --case cpu --threads 1
+
+Cases (each in its own process so that its peak RSS is its own):
+
+- ``cpu``: ``configs/synth_gs_fg2.yaml`` (trainable cnn_small, 21x21x11 grid, 64-wide planar
+  blocks) on 64x128 panoramas and 128x128 tiles, batch 8.
+- ``paper``: ``configs/vigor_cross_unknown_gs_fg2.yaml`` dimensions: 1024 channels, 41x41x11
+  grid, six 128-wide planar blocks, ground map 51x102 (714x1428 input), satellite 45x45 (630),
+  64 radial bins, 1024 correspondences, the full RANSAC protocol. ViT-L/14 weights cannot be
+  loaded here, so the downstream stages read a random 1024-channel map, and the ``encoder`` row
+  times a random **2-block** 1024-wide DINOv2 stand-in (``--vitl`` builds a random 24-block
+  ViT-L/14 instead: same cost as the real one, minutes per image on a CPU).
+
+Each stage runs on detached copies of its inputs, so its backward row is its own. ``matching``
+is the dual-softmax (``geosem.matching`` via ``match_context``), ``losses`` the full objective
+(every GS term, random targets), ``solver`` the pose prediction without / with RANSAC.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("TORCH_DEVICE_BACKEND_AUTOLOAD", "0")
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def _timed(fn, repeats: int):
+    """``(median seconds, last output)`` over ``repeats`` runs after one warm-up run."""
+    out = fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return sorted(times)[len(times) // 2], out
+
+
+def _detach(x):
+    import torch
+
+    if torch.is_tensor(x):
+        return x.detach().requires_grad_(x.is_floating_point())
+    if isinstance(x, dict):
+        return {k: _detach(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_detach(v) for v in x]
+    return x
+
+
+def _leaves(out):
+    import torch
+
+    if torch.is_tensor(out):
+        return [out]
+    items = out.values() if isinstance(out, dict) else out if isinstance(out, (list, tuple)) else []
+    return [t for v in items for t in _leaves(v)]
+
+
+def _scalar(out):
+    """A random linear functional of every floating tensor in ``out`` (for a backward pass)."""
+    total = None
+    for v in _leaves(out):
+        if v.is_floating_point() and v.requires_grad:
+            term = (v * torch_randn_like(v)).sum()
+            total = term if total is None else total + term
+    return total
+
+
+def torch_randn_like(v):
+    import torch
+
+    return torch.randn_like(v)
+
+
+def _stage(name, fn, repeats, results, backward=True):
+    """Median forward time of ``fn()`` and, when it has a graph, of the backward pass alone."""
+    fwd, out = _timed(fn, repeats)
+    bwd = None
+    if backward and _scalar(out) is not None:
+        times = []
+        for _ in range(repeats + 1):
+            loss = _scalar(fn())
+            t0 = time.perf_counter()
+            loss.backward()
+            times.append(time.perf_counter() - t0)
+        bwd = sorted(times[1:])[len(times[1:]) // 2]
+    results.append((name, fwd, bwd))
+    return out
+
+
+def _targets(batch, b, hw, sat_hw):
+    import torch
+
+    batch["gt_xy_m"] = torch.rand(b, 2) * 4 - 2
+    batch["gt_yaw_deg"] = torch.rand(b) * 360 - 180
+    batch["tgt_grd_depth"] = torch.rand(b, *hw) * 30 + 1
+    batch["tgt_grd_depth_valid"] = torch.rand(b, *hw) > 0.3
+    batch["tgt_sat_height"] = torch.rand(b, *sat_hw)
+    batch["tgt_grd_sem"] = torch.softmax(torch.randn(b, 3, *hw), 1) * 0.9
+    batch["tgt_sat_sem"] = torch.softmax(torch.randn(b, 3, *sat_hw), 1)
+    return batch
+
+
+def _build(case: str, vitl: bool):
+    from geosem.config import load_config
+    from geosem.models.registry import build_model
+
+    if case == "cpu":
+        cfg = load_config(ROOT / "configs" / "synth_gs_fg2.yaml")
+        return cfg, build_model(cfg).train()
+    layers, blocks = (24, "[11, 23]") if vitl else (2, "[0, 1]")
+    hf = (f"{{hidden_size: 1024, num_hidden_layers: {layers}, num_attention_heads: 16, "
+          "intermediate_size: 4096, patch_size: 14, image_size: 518}")
+    over = [f"model.encoder.hf_config={hf}", f"model.encoder.radial_blocks={blocks}"]
+    cfg = load_config(ROOT / "configs" / "vigor_cross_unknown_gs_fg2.yaml", over)
+    return cfg, build_model(cfg).train()
+
+
+def run_case(case: str, batch_size: int, repeats: int, vitl: bool) -> dict:
+    import torch
+
+    from geosem.losses.objective import objective
+    from geosem.models.testing import random_batch
+    from geosem.pose.predict import match_context, predict_pose
+
+    torch.manual_seed(0)
+    cfg, model = _build(case, vitl)
+    grd_hw, sat_hw = tuple(cfg.data.grd_size), tuple(cfg.data.sat_size)
+    b = batch_size or (8 if case == "cpu" else 1)
+    batch = _targets(random_batch(b, grd_hw, sat_hw), b, grd_hw, sat_hw)
+    batch["sat_mpp"] = torch.full((b,), 0.114 * 640 / sat_hw[0])
+    res: list = []
+    def encode():
+        return [model.encode(batch["grd"]), model.encode(batch["sat"], False)]
+
+    enc = _stage("encoder (grd + sat)", encode, repeats, res)
+    fg, fs = _detach(enc[0]), _detach(enc[1])
+    hw = tuple(fg["appearance"].shape[-2:])
+    r = _stage("radial head", lambda: model.radial(fg["radial_feats"], wrap=True), repeats, res)
+    r = _detach(r)
+
+    def lifting():
+        lg = model.lifter.grid_for(batch, hw, b)
+        ell = model.likelihood(r, lg)["likelihood"]
+        w = model.aggregator.weights(model.lifter, fg["appearance"], lg, ell)
+        return [model.lifter.weighted_sum(fg["appearance"], lg, w), w]
+
+    bev, w = _detach(_stage("lifting + aggregation", lifting, repeats, res))
+    desc_grd = _detach(_stage("planar blocks + projector", lambda: model.ground(bev), repeats, res))
+    desc_sat = _detach(_stage("satellite branch", lambda: model.sat(fs["appearance"]), repeats, res))
+    sem = _stage("semantic head (both)", lambda: [model.semantic(desc_grd), model.semantic(desc_sat)],
+                 repeats, res)
+    pred = {"desc_grd": desc_grd, "desc_sat": desc_sat, "weights": w, "likelihood": w,
+            "sem_logits_grd": _detach(sem[0]), "sem_logits_sat": _detach(sem[1]),
+            "valid_grd": torch.ones(b, model.grid.n, model.grid.n, dtype=torch.bool),
+            "valid_sat": torch.ones(b, model.grid.n, model.grid.n, dtype=torch.bool),
+            "dustbin": model.dustbin.detach().clone().requires_grad_(True),
+            **{k: _detach(r[k]) for k in ("surface_logit", "radial_logits", "depth_mean", "depth_std")}}
+    _stage("matching (dual softmax)", lambda: [match_context(pred, batch, cfg).P], repeats, res)
+    _stage("losses (full objective)", lambda: objective(pred, batch, cfg)["total"], repeats, res)
+    gen = torch.Generator().manual_seed(0)
+    _stage("solver: Procrustes", lambda: predict_pose(pred, batch, cfg, False, gen), repeats, res, False)
+    few = max(1, repeats // 2)
+    _stage("solver: RANSAC", lambda: predict_pose(pred, batch, cfg, True, gen), few, res, False)
+
+    def step():
+        p = model(batch)
+        model.loss(p, batch)["total"].backward()
+
+    _stage("full training step", step, few, res, False)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return {"case": case, "batch": b, "grd": list(grd_hw), "sat": list(sat_hw), "feat": list(hw),
+            "grid": [model.grid.n, model.grid.n, model.grid.n_z], "channels": model.encoder.out_channels,
+            "encoder": type(model.encoder).__name__ + ("" if case == "cpu" else
+                                                       f" ({'24' if vitl else '2'}-block random stand-in)"),
+            "stages": res, "peak_rss_mb": rss, "threads": torch.get_num_threads()}
+
+
+def _print(r: dict) -> None:
+    print(f"\n== {r['case']}: batch {r['batch']}, grd {r['grd']} -> feat {r['feat']}, sat {r['sat']}, "
+          f"grid {'x'.join(map(str, r['grid']))}, {r['channels']} ch, {r['encoder']}, {r['threads']} threads")
+    print(f"{'stage':32s} {'forward s':>10s} {'backward s':>11s}")
+    for name, fwd, bwd in r["stages"]:
+        print(f"{name:32s} {fwd:10.4f} {'-' if bwd is None else f'{bwd:.4f}':>11s}")
+    print(f"peak RSS: {r['peak_rss_mb']:.0f} MB")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--case", choices=["cpu", "paper", "all"], default="all")
+    ap.add_argument("--batch", type=int, default=0, help="batch size (0: 8 for cpu, 1 for paper)")
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs per stage (median)")
+    ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch default)")
+    ap.add_argument("--vitl", action="store_true", help="paper case: random 24-block ViT-L/14 encoder")
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.child:
+        import torch
+
+        if args.threads:
+            torch.set_num_threads(args.threads)
+        print("RESULT " + json.dumps(run_case(args.case, args.batch, args.repeats, args.vitl)), flush=True)
+        return 0
+    for case in (["cpu", "paper"] if args.case == "all" else [args.case]):
+        cmd = [sys.executable, __file__, "--child", "--case", case, "--batch", str(args.batch),
+               "--repeats", str(args.repeats), "--threads", str(args.threads)]
+        cmd += ["--vitl"] if args.vitl else []
+        out = subprocess.run(cmd, capture_output=True, text=True)
+        lines = [ln for ln in out.stdout.splitlines() if ln.startswith("RESULT ")]
+        if out.returncode or not lines:
+            print(out.stdout[-2000:] + out.stderr[-4000:], file=sys.stderr)
+            return out.returncode or 1
+        _print(json.loads(lines[-1][7:]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
