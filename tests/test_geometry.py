@@ -276,3 +276,14 @@ def test_bev_grid_normalised_matches_grid_sample():
     xy = g.cell_to_metres(t(1.0, 3.0))
     v = torch.nn.functional.grid_sample(field, g.to_normalised(xy).reshape(1, 1, 1, 2), align_corners=True)
     assert v.item() == pytest.approx(1 * 5 + 3)
+
+
+def test_kitti_enu_heading_to_compass_yaw():
+    from geosem.geometry import enu_heading_from_yaw, yaw_from_enu_heading
+
+    assert float(yaw_from_enu_heading(0.0)) == pytest.approx(90.0)  # east
+    assert float(yaw_from_enu_heading(math.pi / 2)) == pytest.approx(0.0)  # north
+    assert float(yaw_from_enu_heading(math.pi)) == pytest.approx(-90.0)  # west
+    assert float(yaw_from_enu_heading(-math.pi / 2)) == pytest.approx(-180.0)  # south
+    for yaw in (-179.0, -45.0, 0.0, 33.0, 179.9):
+        assert float(yaw_from_enu_heading(enu_heading_from_yaw(yaw))) == pytest.approx(yaw, abs=1e-9)

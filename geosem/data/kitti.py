@@ -20,7 +20,6 @@ points up (HighlyAccurate's protocol; the ground-truth yaw is then ``-dtheta * r
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
@@ -29,19 +28,18 @@ import torch
 from geosem.data.io import DataError, image_size
 from geosem.data.sample import CrossViewDataset, SampleMeta
 from geosem.data.vigor import val_split
-from geosem.geometry import SE2, wrap_deg
+from geosem.geometry import KITTI_CAM_FROM_GPS_RF, SE2, wrap_deg, yaw_from_enu_heading
 
 KITTI_MPP_512 = 0.19583  # m/px of the 512-px satmap (zoom 18, scale 2, latitude 49.015)
-CAM_FROM_GPS_RF = (0.26, 1.08)  # left colour camera relative to the GPS/IMU: (right, forward) m
+CAM_FROM_GPS_RF = KITTI_CAM_FROM_GPS_RF  # left colour camera relative to the GPS/IMU: (right, forward) m
 CAM_HEIGHT_M = 1.65
 SPLIT_FILES = {"train": "train_files.txt", "val": "train_files.txt", "test1": "test1_files.txt",
                "test2": "test2_files.txt"}
 
 
 def compass_from_enu_heading(heading_rad: float) -> float:
-    """KITTI oxts heading (radians, 0 = east, counter-clockwise) -> compass yaw (0 = north,
-    clockwise) in degrees, ``[-180, 180)``."""
-    return float(wrap_deg(90.0 - math.degrees(heading_rad)))
+    """KITTI oxts heading -> compass yaw in degrees (see :func:`geosem.geometry.yaw_from_enu_heading`)."""
+    return float(yaw_from_enu_heading(heading_rad))
 
 
 def parse_split_line(line: str, path, lineno: int, with_noise: bool):

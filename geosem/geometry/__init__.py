@@ -34,6 +34,11 @@ VIGOR labels
     A label ``(dr, dc)`` puts the camera at ``row = 320 + dr``, ``col = 320 - dc`` of the
     640-pixel tile (scaled by ``size / 640`` for other sizes).
 
+KITTI headings
+    oxts field 5 is an ENU heading (radians, 0 = east, counter-clockwise):
+    ``yaw_deg = 90 - degrees(heading)`` (:func:`yaw_from_enu_heading`). The left colour camera
+    sits ``(0.26, 1.08)`` m (right, forward) from the GPS/IMU (``KITTI_CAM_FROM_GPS_RF``).
+
 Equirectangular camera
     Normalised image coordinates ``(u, v)`` in ``[-1, 1]`` (``grid_sample`` convention with
     ``align_corners=False``: pixel column ``j`` has centre ``u = (2 j + 1) / W - 1``). Azimuth
@@ -60,18 +65,24 @@ BEV query grid
 
 from geosem.geometry.cameras import EquirectCamera, PinholeCamera, roll_yaw_deg
 from geosem.geometry.canvas import (
+    KITTI_CAM_FROM_GPS_RF,
     SatelliteCanvas,
+    enu_heading_from_yaw,
     latlon_to_world_px,
     mercator_mpp,
     vigor_offset_to_rowcol,
     wrap_deg,
+    yaw_from_enu_heading,
 )
 from geosem.geometry.grid import BEVGrid
 from geosem.geometry.se2 import SE2
 
 __all__ = [
+    "KITTI_CAM_FROM_GPS_RF",
     "SE2",
     "BEVGrid",
+    "enu_heading_from_yaw",
+    "yaw_from_enu_heading",
     "EquirectCamera",
     "PinholeCamera",
     "SatelliteCanvas",

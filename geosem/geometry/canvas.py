@@ -120,3 +120,19 @@ class SatelliteCanvas:
         return torch.stack(
             [rc[..., 0] * n / self.height - 0.5, rc[..., 1] * n / self.width - 0.5], dim=-1
         )
+
+
+# --- KITTI ----------------------------------------------------------------------------------
+
+KITTI_CAM_FROM_GPS_RF = (0.26, 1.08)  # left colour camera relative to the GPS/IMU: (right, forward) m
+
+
+def yaw_from_enu_heading(heading_rad):
+    """KITTI oxts heading (field 5: radians, 0 = east, counter-clockwise) -> compass yaw in
+    degrees (0 = north, clockwise), ``[-180, 180)``."""
+    return wrap_deg(90.0 - np.degrees(heading_rad))
+
+
+def enu_heading_from_yaw(yaw_deg):
+    """Compass yaw (degrees) -> KITTI oxts heading (radians, 0 = east, CCW), ``[-pi, pi)``."""
+    return (np.pi / 2 - np.radians(yaw_deg) + np.pi) % (2 * np.pi) - np.pi

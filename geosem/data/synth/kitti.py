@@ -10,7 +10,6 @@ reference loaders apply (``CameraGPS_shift_left``).
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
@@ -20,11 +19,17 @@ from geosem.data.synth.common import MercatorFrame, TargetSink, ground_targets, 
 from geosem.data.synth.presets import STYLES, Preset
 from geosem.data.synth.render import pinhole_rays, render_ground, render_tile
 from geosem.data.synth.world import WorldFrame, build_world
-from geosem.geometry import SE2, PinholeCamera
+from geosem.geometry import (
+    KITTI_CAM_FROM_GPS_RF,
+    SE2,
+    PinholeCamera,
+    enu_heading_from_yaw,
+    yaw_from_enu_heading,
+)
 from geosem.geometry.canvas import mercator_mpp
 
 CAM_HEIGHT_M = 1.65
-CAM_FROM_GPS_M = (0.26, 1.08)  # camera in the vehicle's ground frame: (right, forward) metres
+CAM_FROM_GPS_M = KITTI_CAM_FROM_GPS_RF  # camera in the vehicle's ground frame: (right, forward) metres
 KITTI_HW = (375, 1242)
 KITTI_SAT_PX = 512
 KITTI_MPP_512 = mercator_mpp(49.015, 18, scale=2.0)  # 0.19583 m/px, the real satmaps' scale
@@ -38,13 +43,13 @@ FRAME_STEP_M = 3.0
 
 
 def compass_to_kitti_yaw_rad(yaw_deg: float) -> float:
-    """Compass yaw (deg, 0 north, clockwise) -> KITTI oxts yaw (rad, 0 east, counter-clockwise)."""
-    return (math.pi / 2 - math.radians(yaw_deg) + math.pi) % (2 * math.pi) - math.pi
+    """Compass yaw (deg) -> KITTI oxts yaw (rad, 0 east, CCW): ``geometry.enu_heading_from_yaw``."""
+    return float(enu_heading_from_yaw(yaw_deg))
 
 
 def kitti_yaw_rad_to_compass(yaw_rad: float) -> float:
     """Inverse of :func:`compass_to_kitti_yaw_rad`, degrees in ``[-180, 180)``."""
-    return (90.0 - math.degrees(yaw_rad) + 180.0) % 360.0 - 180.0
+    return float(yaw_from_enu_heading(yaw_rad))
 
 
 def intrinsics(height: int, width: int) -> np.ndarray:
