@@ -54,6 +54,11 @@ class Trainer:
         acc = Accelerator(cpu=cfg.run.device == "cpu", mixed_precision="no",
                           gradient_accumulation_steps=self.plan.accumulation)
         self.acc = acc
+        ds_plugin = getattr(acc.state, "deepspeed_plugin", None)
+        if ds_plugin is not None:  # the loaders are not prepared: fill DeepSpeed's "auto" sizes
+            ds_plugin.deepspeed_config["train_micro_batch_size_per_gpu"] = self.plan.per_device
+            ds_plugin.deepspeed_config["gradient_accumulation_steps"] = self.plan.accumulation
+            ds_plugin.deepspeed_config["train_batch_size"] = self.plan.global_batch
         seed_everything(int(cfg.run.seed))
         model = model if model is not None else build.build_model(cfg)
         self.train_set = build.EpochSeeded(build.build_dataset(cfg, "train"), cfg.run.seed)

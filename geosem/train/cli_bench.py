@@ -1,0 +1,133 @@
+"""``geosem bench``: training throughput, step-time split and peak memory; 1-vs-2 process scaling.
+
+Cases: ``demo`` (``configs/demo.yaml``) and ``paper`` (the paper's GS-FG^2 sizes: 41x41x11 grid,
+six 128-wide planar blocks, 64 radial bins, 1024-channel features) at a small batch. Without
+DINOv2 weights the ``paper`` case feeds random 1024-channel features (the ``pointwise`` encoder)
+on feature maps of DINOv2's token grid (ground 51x102, satellite 45x45). The scaling figure runs
+the demo case again under ``torchrun --nproc_per_node 2`` (gloo) at the same global batch.
+Writes ``bench.json``. A benchmark script, not a test: figures depend on the machine.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HELP = "benchmark training throughput (samples/s, data vs compute time, memory, CPU scaling)"
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+PAPER = ["model.encoder.name=pointwise", "model.encoder.channels=1024", "model.encoder.trainable=false",
+         "data.grd_size=[102,204]", "data.sat_size=[90,90]", "train.global_batch=2"]
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--cases", default="demo,paper", help="comma-separated: demo, paper")
+    p.add_argument("--steps", type=int, default=6, help="timed steps per case (after 2 warm-up steps)")
+    p.add_argument("--no-scaling", action="store_true", help="skip the 2-process CPU run")
+    p.add_argument("--out", default="runs/bench/bench.json")
+    p.add_argument("--worker", default=None, help=argparse_hidden())
+
+
+def argparse_hidden():
+    import argparse
+
+    return argparse.SUPPRESS
+
+
+def case_overrides(case: str) -> tuple[Path, list[str]]:
+    if case == "demo":
+        return CONFIGS / "demo.yaml", []
+    if case == "paper":
+        return CONFIGS / "demo.yaml", [
+            "model.grid.n=41", "model.grid.n_z=11", "model.planar_blocks=6", "model.planar_dim=128",
+            "model.planar_heads=4", "model.descriptor_dim=128", "model.radial_bins=64",
+            "model.radial_hidden=128", "model.vertical_hidden=64", "model.sat_hidden=256",
+            "model.semantic_hidden=64", "model.num_correspondences=1024", *PAPER]
+    raise ValueError(f"unknown bench case {case!r}; known: demo, paper")
+
+
+def time_case(case: str, steps: int) -> dict:
+    from devices import memory_stats, reset_peak_memory
+    from geosem.config import load_config
+    from geosem.train.loop import Trainer
+    from geosem.train.runlog import setup_text_log
+
+    path, over = case_overrides(case)
+    over = over + ["train.val_every=-1", "train.ckpt_every=0", "train.progress=false", "run.device=cpu",
+                   f"train.max_steps={steps + 2}", "data.num_workers=0"]
+    cfg = load_config(path, over)
+    run_dir = Path(tempfile.mkdtemp(prefix=f"geosem-bench-{case}-"))
+    setup_text_log(run_dir, True)
+    tr = Trainer(cfg, run_dir)
+    tr.train_set.set_epoch(0)
+    tr.loader.sampler.set_epoch(0)
+    it = iter(tr.loader)
+    reset_peak_memory(tr.acc.device)
+    data, compute = [], []
+    for k in range(steps + 2):
+        _, _, _, d, c = tr._step(it)
+        if k >= 2:
+            data.append(d)
+            compute.append(c)
+    n = len(data)
+    step = (sum(data) + sum(compute)) / n
+    mem = memory_stats(tr.acc.device)
+    return {"case": case, "processes": tr.plan.processes, "plan": tr.plan.describe(), "steps": n,
+            "samples_per_s": tr.plan.global_batch / step, "step_s": step, "data_s": sum(data) / n,
+            "compute_s": sum(compute) / n, "peak_mem_mib": mem["peak_bytes"] / 2**20,
+            "mem_source": mem["source"], "device": str(tr.acc.device), "threads": _threads()}
+
+
+def _threads() -> int:
+    import torch
+
+    return torch.get_num_threads()
+
+
+def two_process(case: str, steps: int) -> dict | None:
+    out = Path(tempfile.mkdtemp(prefix="geosem-bench-2p-")) / "w.json"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+           "-m", "geosem", "bench", "--worker", f"{case}:{steps}:{out}"]
+    threads = str(max(1, (os.cpu_count() or 2) // 2))
+    env = {**os.environ, "ACCELERATE_USE_CPU": "1", "OMP_NUM_THREADS": threads}
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    if res.returncode != 0 or not out.is_file():
+        print(res.stderr[-2000:], file=sys.stderr)
+        return None
+    return json.loads(out.read_text())
+
+
+def run(args) -> int:
+    if args.worker:
+        case, steps, out = args.worker.split(":", 2)
+        result = time_case(case, int(steps))
+        if int(os.environ.get("RANK", "0")) == 0:
+            Path(out).write_text(json.dumps(result))
+        return 0
+    t0 = time.perf_counter()
+    results = {"cases": [time_case(c, args.steps) for c in args.cases.split(",")]}
+    if not args.no_scaling:
+        one = next((r for r in results["cases"] if r["case"] == "demo"), None)
+        one = one or time_case("demo", args.steps)
+        two = two_process("demo", args.steps)
+        results["scaling_cpu"] = {"one_process": one, "two_processes": two,
+                                  "speedup": (two["samples_per_s"] / one["samples_per_s"]) if two else None}
+    results["wall_s"] = time.perf_counter() - t0
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=1))
+    for r in results["cases"]:
+        print(f"{r['case']:6s} {r['plan']}: {r['samples_per_s']:.2f} samples/s, step {r['step_s']:.3f} s "
+              f"(data {r['data_s']:.3f} s, compute {r['compute_s']:.3f} s), peak {r['peak_mem_mib']:.0f} MiB "
+              f"({r['mem_source']})")
+    sc = results.get("scaling_cpu")
+    if sc and sc["two_processes"]:
+        one, two = sc["one_process"]["samples_per_s"], sc["two_processes"]["samples_per_s"]
+        print(f"CPU scaling (demo): 1 process {one:.2f} samples/s, 2 processes {two:.2f} samples/s "
+              f"(x{sc['speedup']:.2f})")
+    print(f"wrote {out}")
+    return 0

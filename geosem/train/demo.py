@@ -1,0 +1,97 @@
+"""``geosem demo``: the Quickstart's end-to-end run on a CPU in about ten minutes.
+
+1. generate the ``demo`` synthetic set if absent (``geosem.data.synth.generate``);
+2. train a small GS-FG^2 (``configs/demo.yaml``) for a few minutes;
+3. evaluate it on the test split with and without RANSAC;
+4. print the metric table next to a no-learning baseline (tile centre, zero yaw) and, when
+   the time budget allows, next to the FG^2-dagger variant trained the same way.
+
+Re-running it resumes / reuses the finished runs under ``runs/demo``.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+HELP = "end-to-end demo: synthetic data, train GS-FG^2, evaluate, compare with a baseline"
+DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "demo.yaml"
+# FG^2-dagger: learned per-query height softmax, the FG^2 objective only (no GeoSem terms)
+DAGGER = ["model.height_mode=learned_softmax", "loss.geometry=false", "loss.semantic=false",
+          "loss.hard_negative=false"]
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--config", default=str(DEFAULT_CONFIG), help="demo config (default configs/demo.yaml)")
+    p.add_argument("--out", default="runs/demo", help="folder of the demo runs")
+    p.add_argument("--budget-min", type=float, default=12.0,
+                   help="skip the FG^2-dagger run when it would not finish within this many minutes")
+    p.add_argument("--no-dagger", action="store_true", help="do not train the FG^2-dagger variant")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
+
+
+def baseline_metrics(cfg, split: str = "test") -> dict:
+    """Tile centre, zero yaw for every sample (no learning)."""
+    from geosem.train.build import build_dataset
+    from geosem.train.metrics import metrics_from_rows
+
+    ds = build_dataset(cfg, split)
+    rows = []
+    for i in range(len(ds)):
+        s = ds[i]
+        rows.append({"sample_id": s["sample_id"], "gt_east_m": float(s["gt_xy_m"][0]),
+                     "gt_north_m": float(s["gt_xy_m"][1]), "gt_yaw_deg": float(s["gt_yaw_deg"]),
+                     "pred_east_m": 0.0, "pred_north_m": 0.0, "pred_yaw_deg": 0.0, "ok": 1})
+    return metrics_from_rows(rows, kitti=cfg.data.dataset == "kitti")
+
+
+def train_and_eval(name: str, cfg, out: Path) -> tuple[dict, Path]:
+    from geosem.train.checkpoint import latest_checkpoint
+    from geosem.train.cli_eval import evaluate_checkpoint
+    from geosem.train.cli_train import train_main
+
+    run_dir = out / name
+    code = train_main(cfg, run_dir, "auto")
+    if code != 0:
+        raise SystemExit(code)
+    best = run_dir / "checkpoints" / "best"
+    ckpt = best if best.is_dir() else latest_checkpoint(run_dir)
+    return evaluate_checkpoint(ckpt, "test", ("no_ransac", "ransac"), run_dir / "eval_test"), run_dir
+
+
+def run(args) -> int:
+    from geosem.config import ConfigError, load_config
+    from geosem.train.cli_train import ensure_synthetic
+    from geosem.train.metrics import markdown_table
+
+    t0 = time.perf_counter()
+    out = Path(args.out)
+    try:
+        cfg = load_config(args.config, args.overrides)
+        ensure_synthetic(cfg)
+        t_train = time.perf_counter()
+        results = {"baseline (tile centre, zero yaw)": baseline_metrics(cfg)}
+        gs, gs_dir = train_and_eval("gs_fg2", cfg, out)
+        results.update({f"GS-FG2 ({m})": v for m, v in gs.items()})
+        one_run = time.perf_counter() - t_train
+        dirs = [gs_dir]
+        if not args.no_dagger and (time.perf_counter() - t0 + one_run) / 60 <= args.budget_min:
+            cfg_dagger = load_config(args.config, args.overrides + DAGGER)
+            dagger, d_dir = train_and_eval("fg2_dagger", cfg_dagger, out)
+            results.update({f"FG2-dagger ({m})": v for m, v in dagger.items()})
+            dirs.append(d_dir)
+        elif not args.no_dagger:
+            print(f"skipping FG2-dagger: it would not finish within --budget-min {args.budget_min}",
+                  file=sys.stderr)
+    except (ConfigError, ValueError, FileNotFoundError) as e:
+        print(f"geosem demo: error: {e}", file=sys.stderr)
+        return 2
+    table = markdown_table(results)
+    (out / "results.md").write_text(table)
+    print("\n" + table)
+    for d in dirs:
+        print(f"{d.name}: checkpoints {d / 'checkpoints'}, metrics {d / 'eval_test'}, "
+              f"TensorBoard: tensorboard --logdir {d / 'tb'}")
+    print(f"table written to {out / 'results.md'}; total {(time.perf_counter() - t0) / 60:.1f} min")
+    return 0
