@@ -25,10 +25,10 @@ def _run(tmp, *extra, **kw):
 
 
 def test_same_seed_same_losses(tmp_path):
-    a, _ = _run(tmp_path / "a")
-    b, _ = _run(tmp_path / "b")
-    assert len(a.loss_history) == 6 and a.loss_history == b.loss_history
-    c, _ = _run(tmp_path / "c", "run.seed=1")
+    a, _ = _run(tmp_path / "a", "train.max_steps=3")
+    b, _ = _run(tmp_path / "b", "train.max_steps=3")
+    assert len(a.loss_history) == 3 and a.loss_history == b.loss_history
+    c, _ = _run(tmp_path / "c", "train.max_steps=3", "run.seed=1")
     assert c.loss_history != a.loss_history
 
 

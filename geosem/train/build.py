@@ -80,13 +80,21 @@ class EpochSeeded(torch.utils.data.Dataset):
             return self.dataset[i]
 
 
-def _worker_init():
-    try:
-        from geosem.data.io import worker_init
+def worker_init(worker_id: int) -> None:
+    """DataLoader workers ignore SIGINT / SIGTERM (the main process saves and stops them)."""
+    import signal
 
-        return worker_init
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    try:
+        from geosem.data.io import worker_init as data_worker_init
     except ImportError:
-        return None
+        return
+    data_worker_init(worker_id)
+
+
+def _worker_init():
+    return worker_init
 
 
 def train_loader(cfg, dataset: EpochSeeded, plan: BatchPlan, rank: int) -> torch.utils.data.DataLoader:

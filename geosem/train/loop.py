@@ -102,6 +102,7 @@ class Trainer:
         load_model_weights(self.unwrapped, ck["model"], str(path / "model.safetensors"))
         self.optimizer.optimizer.load_state_dict(ck["optimizer"])
         self.state = RunState.from_dict(ck["trainer"])
+        self.state.last_checkpoint = str(path)
         self.scheduler.load_state_dict(self.state.scheduler)
         if self.state.processes != self.plan.processes:
             LOG.warning("resuming a %d-process run on %d processes: data order is kept, RNG streams are not",
