@@ -47,3 +47,15 @@ def test_cli_refuses_existing_run_without_resume(tmp_path, capsys):
     assert main(args + ["--resume", "auto"]) == 0  # already finished: nothing to do
     assert main(args[:-1] + ["train.lr=0.5", "--resume", "auto"]) == 2
     assert "train.lr: 0.0001 -> 0.5" in capsys.readouterr().err
+
+
+def test_demo_pipeline_on_the_toy_doubles(tmp_path, capsys):
+    from geosem.cli import main
+
+    args = ["demo", "--config", str(ROOT / "configs" / "tiny.yaml"), "--out", str(tmp_path),
+            "data.dataset=toy", "model.backend=toy", "train.max_steps=2", "train.val_every=2",
+            "train.lr=0.01"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "baseline (tile centre, zero yaw)" in out and "GS-FG2 (ransac)" in out and "FG2-dagger" in out
+    assert (tmp_path / "results.md").is_file() and (tmp_path / "gs_fg2" / "tb").is_dir()

@@ -138,7 +138,7 @@ class Trainer:
             with fp32_region(pred, device=self.acc.device) as pred32:
                 losses = self.unwrapped.loss(pred32, batch)
             self.acc.backward(losses["total"])
-        self._last = (pred, batch)
+        self._last = ({k: v.detach() if torch.is_tensor(v) else v for k, v in pred.items()}, batch)
         return {k: v.detach().float() for k, v in losses.items()}
 
     def _grads_finite(self) -> bool:
