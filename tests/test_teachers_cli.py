@@ -159,6 +159,18 @@ def test_sam3_panorama_and_satellite(vigor, sam3_weights, tmp_path):
     assert sat.prompts["paved"] == ["road", "sidewalk", "pavement", "parking lot"]
 
 
+def test_sam3_prompt_batches_agree(sam3_weights):
+    from geosem.teachers.base import TeacherOptions, build_teacher
+
+    img = np.random.default_rng(0).integers(0, 255, (40, 40, 3), dtype=np.uint8)
+    maps = []
+    for batch in (1, 4, 16):
+        opts = TeacherOptions(view="sat", camera="satellite", weights=str(sam3_weights), prompt_batch=batch)
+        maps.append(build_teacher("sam3", opts).segment_square(img))
+    np.testing.assert_allclose(maps[0], maps[1], atol=2e-2)
+    np.testing.assert_allclose(maps[0], maps[2], atol=2e-2)
+
+
 def test_da2_from_source_path(vigor, da2):
     src, weights = da2
     assert _targets(vigor, "--dataset", "vigor", "--teacher", "da2", "--weights", str(weights),

@@ -71,6 +71,7 @@ class TeacherOptions:
     input_size: list[int] | None = None  # [H, W] the model sees (None: the teacher's default)
     prompts: dict[str, list[str]] | None = None  # SAM3: class -> text prompts
     tiles: int = 6  # SAM3: square tiles around a panorama
+    prompt_batch: int = 16  # SAM3: prompts decoded together (memory only; results identical)
     max_depth_m: float = 100.0  # depth teachers: farther metric depth is invalid (sky)
     cam_height_m: float = 2.5  # depth teachers: camera height of the scale rule
 

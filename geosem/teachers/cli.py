@@ -29,6 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--prompts", default=None,
                    help="sam3: YAML {paved: [...], building: [...], vegetation: [...]}")
     p.add_argument("--tiles", type=int, default=6, help="sam3: square tiles around a panorama")
+    p.add_argument("--prompt-batch", type=int, default=16, help="sam3: prompts decoded together (memory)")
     p.add_argument("--cam-height", type=float, default=None,
                    help="camera height in m (default 2.5, KITTI 1.65)")
     p.add_argument("--max-depth", type=float, default=100.0, help="depth beyond this (m) is invalid (sky)")
@@ -68,6 +69,7 @@ def _options(args, dev):
         view=view, camera=camera_of(args.dataset, view), weights=args.weights, device=dev.device,
         source=args.source, entry=args.entry, input_size=size,
         prompts=load_prompts(args.prompts) if args.teacher == "sam3" else None, tiles=args.tiles,
+        prompt_batch=args.prompt_batch,
         max_depth_m=args.max_depth, cam_height_m=args.cam_height or CAM_HEIGHT_M[args.dataset])
 
 

@@ -67,6 +67,18 @@ def combine(per_prompt: np.ndarray, prompt_class: list[int]) -> np.ndarray:
     return np.where(total > 1.0, out / np.maximum(total, 1e-12), out)
 
 
+def _expand(vision, n: int):
+    """The vision encoder output of one image repeated (as views) for ``n`` prompts."""
+    import torch
+
+    def rep(x):
+        if isinstance(x, tuple):
+            return tuple(rep(t) for t in x)
+        return x.expand(n, *x.shape[1:]) if isinstance(x, torch.Tensor) else x
+
+    return type(vision)(**{k: rep(v) for k, v in vision.items()})
+
+
 def load_model(weights: str, device):
     require_transformers("sam3")
     folder = require_path(weights, "sam3", hint=WEIGHTS_HINT)
@@ -122,21 +134,27 @@ class Sam3Teacher:
         return feats, enc["attention_mask"]
 
     def _prompt_maps(self, x) -> np.ndarray:
-        """Pixel values ``[1, 3, S, S]`` -> per-prompt soft maps ``[N, m, m]`` (mask resolution)."""
+        """Pixel values ``[1, 3, S, S]`` -> per-prompt soft maps ``[N, m, m]`` (mask resolution).
+
+        The vision features are computed once and shared (expanded) by a batch of prompts; the
+        prompt-conditioned DETR encoder/decoder runs on ``prompt_batch`` prompts at a time.
+        """
         import torch
         from transformers.modeling_outputs import BaseModelOutputWithPooling
 
         feats, mask = self.text
-        maps = []
         vision = self.model.get_vision_features(pixel_values=x)
-        for i in range(len(self.prompt_list)):
-            t = BaseModelOutputWithPooling(last_hidden_state=feats.last_hidden_state[i:i + 1],
-                                           pooler_output=feats.pooler_output[i:i + 1])
-            out = self.model(vision_embeds=vision, text_embeds=t, attention_mask=mask[i:i + 1])
+        maps = []
+        step = max(1, self.opts.prompt_batch)
+        for i in range(0, len(self.prompt_list), step):
+            j = min(i + step, len(self.prompt_list))
+            t = BaseModelOutputWithPooling(last_hidden_state=feats.last_hidden_state[i:j],
+                                           pooler_output=feats.pooler_output[i:j])
+            out = self.model(vision_embeds=_expand(vision, j - i), text_embeds=t, attention_mask=mask[i:j])
             score = torch.sigmoid(out.pred_logits.float()) * torch.sigmoid(out.presence_logits.float())
-            soft = torch.sigmoid(out.pred_masks.float()) * score[..., None, None]  # [1, Q, m, m]
-            maps.append(soft.amax(dim=1)[0])
-        return torch.stack(maps).cpu().numpy()
+            soft = torch.sigmoid(out.pred_masks.float()) * score[..., None, None]  # [n, Q, m, m]
+            maps.append(soft.amax(dim=1))
+        return torch.cat(maps).cpu().numpy()
 
     def segment_square(self, img: np.ndarray) -> np.ndarray:
         """Square RGB ``uint8 [S', S', 3]`` -> class maps ``float32 [3, S', S']``."""
