@@ -2,7 +2,7 @@
 
     python benchmarks/bench_model.py                      # both cases, batch 1 at paper size
     python benchmarks/bench_model.py --case paper --batch 3 --repeats 2
-    python benchmarks/bench_model.py --case cpu --threads 1
+    python benchmarks/bench_model.py --case cpu --threads 1 --precision bf16
 
 Cases (each in its own process so that its peak RSS is its own):
 
@@ -17,7 +17,9 @@ Cases (each in its own process so that its peak RSS is its own):
 
 Each stage runs on detached copies of its inputs, so its backward row is its own. ``matching``
 is the dual-softmax (``geosem.matching`` via ``match_context``), ``losses`` the full objective
-(every GS term, random targets), ``solver`` the pose prediction without / with RANSAC.
+(every GS term, random targets), ``solver`` the pose prediction without / with RANSAC. The
+encoder runs in FP32 by default (``--precision bf16`` for the feature region as trained: CPUs
+without BF16 matrix units take a slow path, about 10x slower here).
 """
 
 from __future__ import annotations
@@ -47,15 +49,16 @@ def _timed(fn, repeats: int):
     return sorted(times)[len(times) // 2], out
 
 
-def _detach(x):
+def _detach(x, grad: bool = True):
+    """Detached copies that start a new graph (``grad=False``: as a frozen encoder's outputs)."""
     import torch
 
     if torch.is_tensor(x):
-        return x.detach().requires_grad_(x.is_floating_point())
+        return x.detach().requires_grad_(grad and x.is_floating_point())
     if isinstance(x, dict):
-        return {k: _detach(v) for k, v in x.items()}
+        return {k: _detach(v, grad) for k, v in x.items()}
     if isinstance(x, list):
-        return [_detach(v) for v in x]
+        return [_detach(v, grad) for v in x]
     return x
 
 
@@ -113,22 +116,23 @@ def _targets(batch, b, hw, sat_hw):
     return batch
 
 
-def _build(case: str, vitl: bool):
+def _build(case: str, vitl: bool, precision: str):
     from geosem.config import load_config
     from geosem.models.registry import build_model
 
     if case == "cpu":
-        cfg = load_config(ROOT / "configs" / "synth_gs_fg2.yaml")
+        cfg = load_config(ROOT / "configs" / "synth_gs_fg2.yaml", [f"train.mixed_precision={precision}"])
         return cfg, build_model(cfg).train()
     layers, blocks = (24, "[11, 23]") if vitl else (2, "[0, 1]")
     hf = (f"{{hidden_size: 1024, num_hidden_layers: {layers}, num_attention_heads: 16, "
           "intermediate_size: 4096, patch_size: 14, image_size: 518}")
-    over = [f"model.encoder.hf_config={hf}", f"model.encoder.radial_blocks={blocks}"]
+    over = [f"model.encoder.hf_config={hf}", f"model.encoder.radial_blocks={blocks}",
+            f"train.mixed_precision={precision}"]
     cfg = load_config(ROOT / "configs" / "vigor_cross_unknown_gs_fg2.yaml", over)
     return cfg, build_model(cfg).train()
 
 
-def run_case(case: str, batch_size: int, repeats: int, vitl: bool) -> dict:
+def run_case(case: str, batch_size: int, repeats: int, vitl: bool, precision: str = "no") -> dict:
     import torch
 
     from geosem.losses.objective import objective
@@ -136,7 +140,7 @@ def run_case(case: str, batch_size: int, repeats: int, vitl: bool) -> dict:
     from geosem.pose.predict import match_context, predict_pose
 
     torch.manual_seed(0)
-    cfg, model = _build(case, vitl)
+    cfg, model = _build(case, vitl, precision)
     grd_hw, sat_hw = tuple(cfg.data.grd_size), tuple(cfg.data.sat_size)
     b = batch_size or (8 if case == "cpu" else 1)
     batch = _targets(random_batch(b, grd_hw, sat_hw), b, grd_hw, sat_hw)
@@ -146,7 +150,7 @@ def run_case(case: str, batch_size: int, repeats: int, vitl: bool) -> dict:
         return [model.encode(batch["grd"]), model.encode(batch["sat"], False)]
 
     enc = _stage("encoder (grd + sat)", encode, repeats, res)
-    fg, fs = _detach(enc[0]), _detach(enc[1])
+    fg, fs = _detach(enc[0], model.encoder.trainable), _detach(enc[1], model.encoder.trainable)
     hw = tuple(fg["appearance"].shape[-2:])
     r = _stage("radial head", lambda: model.radial(fg["radial_feats"], wrap=True), repeats, res)
     r = _detach(r)
@@ -185,12 +189,13 @@ def run_case(case: str, batch_size: int, repeats: int, vitl: bool) -> dict:
             "grid": [model.grid.n, model.grid.n, model.grid.n_z], "channels": model.encoder.out_channels,
             "encoder": type(model.encoder).__name__ + ("" if case == "cpu" else
                                                        f" ({'24' if vitl else '2'}-block random stand-in)"),
-            "stages": res, "peak_rss_mb": rss, "threads": torch.get_num_threads()}
+            "stages": res, "peak_rss_mb": rss, "threads": torch.get_num_threads(), "precision": precision}
 
 
 def _print(r: dict) -> None:
     print(f"\n== {r['case']}: batch {r['batch']}, grd {r['grd']} -> feat {r['feat']}, sat {r['sat']}, "
-          f"grid {'x'.join(map(str, r['grid']))}, {r['channels']} ch, {r['encoder']}, {r['threads']} threads")
+          f"grid {'x'.join(map(str, r['grid']))}, {r['channels']} ch, {r['encoder']}, "
+          f"{r['threads']} threads, encoder precision {r['precision']}")
     print(f"{'stage':32s} {'forward s':>10s} {'backward s':>11s}")
     for name, fwd, bwd in r["stages"]:
         print(f"{name:32s} {fwd:10.4f} {'-' if bwd is None else f'{bwd:.4f}':>11s}")
@@ -204,6 +209,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per stage (median)")
     ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch default)")
     ap.add_argument("--vitl", action="store_true", help="paper case: random 24-block ViT-L/14 encoder")
+    ap.add_argument("--precision", choices=["no", "bf16"], default="no",
+                    help="train.mixed_precision for the encoder (default no: CPU BF16 matmuls are slow)")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
@@ -211,11 +218,12 @@ def main(argv=None) -> int:
 
         if args.threads:
             torch.set_num_threads(args.threads)
-        print("RESULT " + json.dumps(run_case(args.case, args.batch, args.repeats, args.vitl)), flush=True)
+        res = run_case(args.case, args.batch, args.repeats, args.vitl, args.precision)
+        print("RESULT " + json.dumps(res), flush=True)
         return 0
     for case in (["cpu", "paper"] if args.case == "all" else [args.case]):
         cmd = [sys.executable, __file__, "--child", "--case", case, "--batch", str(args.batch),
-               "--repeats", str(args.repeats), "--threads", str(args.threads)]
+               "--repeats", str(args.repeats), "--threads", str(args.threads), "--precision", args.precision]
         cmd += ["--vitl"] if args.vitl else []
         out = subprocess.run(cmd, capture_output=True, text=True)
         lines = [ln for ln in out.stdout.splitlines() if ln.startswith("RESULT ")]
