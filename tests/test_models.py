@@ -15,13 +15,7 @@ CONTRACT = ["desc_grd", "desc_sat", "valid_grd", "valid_sat", "sem_logits_grd", 
 RADIAL = ["surface_logit", "radial_logits", "depth_mean", "depth_std", "likelihood"]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny tensors: one intra-op thread avoids oversubscription on the shared 2-core machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _model(encoder="cnn_small", mode="radial", seed=0, **extra):

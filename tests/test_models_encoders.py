@@ -10,13 +10,7 @@ from geosem.models.encoders import build_encoder
 from geosem.models.registry import build_model
 from geosem.models.testing import TINY_DINOV2, TINY_SIZES, random_batch, tiny_config
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_tiny_dinov2_token_grid_and_radial_blocks():

@@ -16,12 +16,7 @@ from geosem.models.testing import random_batch, tiny_config
 PANO = {"camera": ["equirect"]}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _periodic_bilinear(col_values: torch.Tensor, u: torch.Tensor) -> torch.Tensor:

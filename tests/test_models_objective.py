@@ -23,12 +23,7 @@ VARIANTS = {  # name -> (height_mode, geometry, semantic, hard_negative)
 }
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _full_batch(b=2, hw=(32, 64), sat_hw=(32, 32)):

@@ -19,15 +19,7 @@ FRAMES = ["raw_data/2011_09_26/2011_09_26_drive_0001_sync/image_02/data/00000000
           "raw_data/2011_09_26/2011_09_26_drive_0001_sync/image_02/data/0000000001.png"]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny models on a shared 2-core machine: threads only add contention."""
-    import torch
-
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(autouse=True)
