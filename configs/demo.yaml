@@ -29,13 +29,15 @@ model:
   num_correspondences: 256
 train:
   global_batch: 8
-  max_steps: 120
+  max_steps: 600  # about 0.4 s per step on 2 idle cores
   lr: 1.0e-3
+  lr_schedule: cosine
+  warmup_steps: 20
   log_every: 10
-  image_every: 40
-  ckpt_every: 40
+  image_every: 150
+  ckpt_every: 150
   keep_last: 2
-  val_every: 40
+  val_every: 150
   val_max_samples: 64
 eval:
   batch_size: 16
