@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import cv2
@@ -10,7 +11,17 @@ from omegaconf import OmegaConf
 
 from geosem.data.config import DataConfig
 
-SHARED = Path("/work/shared/data")
+
+def shared_data_dir() -> Path:
+    """The project's real label samples (``../shared/data`` beside the checkout): the
+    ``GEOSEM_SHARED_DATA`` variable, else the folder beside the repository, else /work/shared/data."""
+    env = os.environ.get("GEOSEM_SHARED_DATA")
+    candidates = [Path(env)] if env else []
+    candidates += [Path(__file__).resolve().parents[2] / "shared" / "data", Path("/work/shared/data")]
+    return next((c for c in candidates if c.is_dir()), candidates[0])
+
+
+SHARED = shared_data_dir()
 VIGOR_LABELS = SHARED / "vigor_labels"
 KITTI_SPLITS = SHARED / "kitti_splits"
 P_RECT_02 = ("7.215377e+02 0.000000e+00 6.095593e+02 4.485728e+01 0.000000e+00 7.215377e+02 "

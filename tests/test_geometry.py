@@ -1,11 +1,11 @@
 """Analytic cases for every convention of geosem.geometry (see docs/conventions.md)."""
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from data_fixtures import shared_data_dir
 
 from geosem.geometry import (
     SE2,
@@ -22,7 +22,7 @@ from geosem.geometry.cameras import wrap_u
 from geosem.geometry.canvas import rowcol_to_vigor_offset, world_px_to_latlon
 from geosem.geometry.se2 import angle_error_deg, wrap_deg_tensor
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+SHARED = shared_data_dir()
 
 
 def t(*x):
