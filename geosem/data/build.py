@@ -55,8 +55,9 @@ def make_loader(dataset, batch_size: int, shuffle: bool, num_workers: int = 0, d
     """A DataLoader with the project collate and one OpenCV/torch thread per worker."""
     import torch
 
-    from geosem.data.io import worker_init
+    from geosem.data.io import before_fork, worker_init
 
+    before_fork(num_workers)
     return torch.utils.data.DataLoader(
         dataset, batch_size=batch_size, shuffle=shuffle and sampler is None, sampler=sampler,
         num_workers=num_workers, collate_fn=collate, worker_init_fn=worker_init if num_workers else None,

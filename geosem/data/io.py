@@ -166,6 +166,19 @@ def _area_chw(arr: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
     return t[0].float().numpy()
 
 
+def before_fork(num_workers: int) -> None:
+    """Call in the parent before starting DataLoader workers.
+
+    A forked child that reconfigures an OpenCV thread pool inherited from its parent (our
+    :func:`worker_init` sets one thread per worker) deadlocks; it happens whenever the parent
+    used OpenCV's pool first (e.g. generating the synthetic set in the same process). Making the
+    parent single-threaded for OpenCV before the fork avoids it; with workers, the parent does no
+    decoding anyway.
+    """
+    if num_workers > 0:
+        cv2.setNumThreads(1)
+
+
 def worker_init(worker_id: int = 0) -> None:
     """DataLoader ``worker_init_fn``: one OpenCV and one torch thread per worker (parallelism
     comes from the workers; nested thread pools only oversubscribe the cores)."""

@@ -93,7 +93,16 @@ def worker_init(worker_id: int) -> None:
     data_worker_init(worker_id)
 
 
-def _worker_init():
+def _worker_init(workers: int):
+    """``worker_init_fn`` for ``workers`` DataLoader workers (None without workers); makes the
+    parent fork-safe for OpenCV first (:func:`geosem.data.io.before_fork`)."""
+    if not workers:
+        return None
+    try:
+        from geosem.data.io import before_fork
+    except ImportError:
+        return worker_init
+    before_fork(workers)
     return worker_init
 
 
@@ -102,7 +111,7 @@ def train_loader(cfg, dataset: EpochSeeded, plan: BatchPlan, rank: int) -> torch
     workers = int(cfg.data.num_workers)
     return torch.utils.data.DataLoader(
         dataset, batch_size=plan.per_device, sampler=sampler, collate_fn=collate_fn(cfg),
-        num_workers=workers, worker_init_fn=_worker_init() if workers else None,
+        num_workers=workers, worker_init_fn=_worker_init(workers),
         persistent_workers=False, drop_last=False)
 
 
@@ -112,7 +121,7 @@ def eval_loader(cfg, dataset, processes: int, rank: int, batch_size: int) -> tor
     workers = int(cfg.data.num_workers)
     return torch.utils.data.DataLoader(
         indexed, batch_size=batch_size, sampler=sampler, collate_fn=collate_fn(cfg),
-        num_workers=workers, worker_init_fn=_worker_init() if workers else None)
+        num_workers=workers, worker_init_fn=_worker_init(workers))
 
 
 class Indexed(torch.utils.data.Dataset):
