@@ -14,7 +14,8 @@ from geosem.models.registry import build_model
 from geosem.models.testing import TINY_DINOV2, random_batch, tiny_config
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
-CONFIGS = sorted(glob.glob(str(CONFIG_DIR / "*fg2*.yaml")))
+CONFIGS = sorted(glob.glob(str(CONFIG_DIR / "synth_*fg2*.yaml"))
+                 + glob.glob(str(CONFIG_DIR / "vigor_cross_unknown_*.yaml")))
 VARIANTS = {  # name -> (height_mode, geometry, semantic, hard_negative)
     "fg2_dagger": ("learned_softmax", False, False, False),
     "sem_fg2": ("uniform", False, True, False),

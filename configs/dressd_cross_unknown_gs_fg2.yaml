@@ -1,0 +1,12 @@
+# GS-FG^2, DReSS-D cross-area, unknown orientation (paper Table 4; evaluate with --ransac off).
+base: dressd_unknown_base.yaml
+run:
+  name: dressd_cross_unknown_gs_fg2
+data:
+  area: cross
+model:
+  height_mode: radial
+loss:
+  geometry: true
+  semantic: true
+  hard_negative: true

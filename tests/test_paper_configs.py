@@ -1,0 +1,48 @@
+"""Every experiment of the paper has a config, and each carries the paper's settings."""
+
+from pathlib import Path
+
+import pytest
+
+from geosem.config import load_config
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+GS = ("radial", True, True, True)
+DAGGER = ("learned_softmax", False, False, False)
+
+# config -> (dataset, area, beta, variant settings)
+PAPER = {
+    "vigor_cross_unknown_gs_fg2": ("vigor", "cross", 100.0, GS),
+    "vigor_cross_unknown_fg2_dagger": ("vigor", "cross", 100.0, DAGGER),
+    "vigor_same_unknown_gs_fg2": ("vigor", "same", 100.0, GS),
+    "vigor_same_unknown_fg2_dagger": ("vigor", "same", 100.0, DAGGER),
+    "dressd_cross_unknown_gs_fg2": ("dressd", "cross", 100.0, GS),
+    "dressd_cross_unknown_fg2_dagger": ("dressd", "cross", 100.0, DAGGER),
+    "dressd_same_unknown_gs_fg2": ("dressd", "same", 100.0, GS),
+    "dressd_same_unknown_fg2_dagger": ("dressd", "same", 100.0, DAGGER),
+    "kitti_pm10_gs_fg2": ("kitti", "same", 1.0, GS),
+    "kitti_pm10_fg2_dagger": ("kitti", "same", 1.0, DAGGER),
+}
+
+
+@pytest.mark.parametrize("name", sorted(PAPER))
+def test_paper_config(name):
+    cfg = load_config(CONFIGS / f"{name}.yaml")
+    dataset, area, beta, (mode, geo, sem, hn) = PAPER[name]
+    assert (cfg.data.dataset, cfg.data.area, cfg.loss.beta) == (dataset, area, beta)
+    assert (cfg.model.height_mode, cfg.loss.geometry, cfg.loss.semantic, cfg.loss.hard_negative) == (
+        mode, geo, sem, hn)
+    # shared paper settings (App. B.5): frozen DINOv2 ViT-L/14, 41x41x11, 64 bins, 128-d, 1024 matches
+    assert cfg.model.encoder.name == "dinov2" and cfg.model.encoder.channels == 1024
+    assert (cfg.model.grid.n, cfg.model.grid.n_z, cfg.model.grid.extent) == (41, 11, 35.5)
+    assert (cfg.model.radial_bins, cfg.model.descriptor_dim, cfg.model.num_correspondences) == (64, 128, 1024)
+    assert (cfg.train.global_batch, cfg.train.lr, cfg.train.weight_decay, cfg.run.seed) == (24, 1e-4, 0.0, 0)
+    assert cfg.train.mixed_precision == "bf16" and cfg.run.name == name
+    if dataset == "kitti":
+        noise = (cfg.data.shift_range_m, cfg.data.rot_range_deg, cfg.data.kitti_tile)
+        assert noise == (20.0, 10.0, "heading_up")
+        assert all(s % 14 == 0 for s in list(cfg.data.grd_size) + list(cfg.data.sat_size))
+    else:
+        assert cfg.data.orientation == "unknown" and cfg.train.epochs == 25
+    if dataset == "dressd":
+        assert cfg.data.label_root == "splits_new" and cfg.data.tile_zoom == 18
