@@ -10,7 +10,7 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 GS = ("radial", True, True, True)
 DAGGER = ("learned_softmax", False, False, False)
 
-# config -> (dataset, area, beta, variant settings)
+# config -> (dataset, area (None: KITTI picks the area by the test split), beta, variant settings)
 PAPER = {
     "vigor_cross_unknown_gs_fg2": ("vigor", "cross", 100.0, GS),
     "vigor_cross_unknown_fg2_dagger": ("vigor", "cross", 100.0, DAGGER),
@@ -20,8 +20,8 @@ PAPER = {
     "dressd_cross_unknown_fg2_dagger": ("dressd", "cross", 100.0, DAGGER),
     "dressd_same_unknown_gs_fg2": ("dressd", "same", 100.0, GS),
     "dressd_same_unknown_fg2_dagger": ("dressd", "same", 100.0, DAGGER),
-    "kitti_pm10_gs_fg2": ("kitti", "same", 1.0, GS),
-    "kitti_pm10_fg2_dagger": ("kitti", "same", 1.0, DAGGER),
+    "kitti_pm10_gs_fg2": ("kitti", None, 1.0, GS),
+    "kitti_pm10_fg2_dagger": ("kitti", None, 1.0, DAGGER),
 }
 
 
@@ -29,7 +29,8 @@ PAPER = {
 def test_paper_config(name):
     cfg = load_config(CONFIGS / f"{name}.yaml")
     dataset, area, beta, (mode, geo, sem, hn) = PAPER[name]
-    assert (cfg.data.dataset, cfg.data.area, cfg.loss.beta) == (dataset, area, beta)
+    assert (cfg.data.dataset, cfg.loss.beta) == (dataset, beta)
+    assert area is None or cfg.data.area == area
     assert (cfg.model.height_mode, cfg.loss.geometry, cfg.loss.semantic, cfg.loss.hard_negative) == (
         mode, geo, sem, hn)
     # shared paper settings (App. B.5): frozen DINOv2 ViT-L/14, 41x41x11, 64 bins, 128-d, 1024 matches
