@@ -23,6 +23,28 @@ class DataError(ValueError):
     """A dataset file, folder or label line that does not match what the loader expects."""
 
 
+def parse_lines(path: Path, parse, what: str, bad_lines: list[str] | None = None) -> list:
+    """``parse(line, path, lineno)`` for every non-blank line of a text file ``what``.
+
+    With ``bad_lines`` given, a line whose parse raises :class:`DataError` is recorded there and
+    skipped instead of raising (check-data collects them all).
+    """
+    if not path.is_file():
+        raise DataError(f"{path}: {what} not found")
+    out = []
+    with open(path) as f:
+        for lineno, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            try:
+                out.append(parse(line, path, lineno))
+            except DataError as e:
+                if bad_lines is None:
+                    raise
+                bad_lines.append(str(e))
+    return out
+
+
 def read_bytes(path: str | Path) -> np.ndarray:
     """The whole file as ``uint8 [N]``; a missing file is a :class:`DataError`."""
     try:

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from geosem.data.io import DataError, image_size
+from geosem.data.io import DataError, image_size, parse_lines
 from geosem.data.sample import CrossViewDataset, SampleMeta
 from geosem.data.vigor import val_split
 from geosem.geometry import KITTI_CAM_FROM_GPS_RF, SE2, wrap_deg, yaw_from_enu_heading
@@ -65,20 +65,8 @@ def parse_split_line(line: str, path, lineno: int, with_noise: bool):
 
 
 def read_split(path: Path, with_noise: bool, bad_lines: list[str] | None = None):
-    if not path.is_file():
-        raise DataError(f"{path}: KITTI split file not found (data.split_dir or the dataset root)")
-    out = []
-    with open(path) as f:
-        for lineno, line in enumerate(f, 1):
-            if not line.strip():
-                continue
-            try:
-                out.append(parse_split_line(line, path, lineno, with_noise))
-            except DataError as e:
-                if bad_lines is None:
-                    raise
-                bad_lines.append(str(e))
-    return out
+    return parse_lines(path, lambda line, p, n: parse_split_line(line, p, n, with_noise),
+                       "KITTI split file (data.split_dir or the dataset root)", bad_lines)
 
 
 def read_intrinsics(path: Path) -> np.ndarray:

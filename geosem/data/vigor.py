@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geosem.data.io import DataError, image_size
+from geosem.data.io import DataError, image_size, parse_lines
 from geosem.data.sample import CrossViewDataset, SampleMeta
 from geosem.geometry import SatelliteCanvas, mercator_mpp, roll_yaw_deg, vigor_offset_to_rowcol, wrap_deg
 
@@ -60,20 +60,7 @@ def parse_label_line(line: str, path, lineno: int) -> tuple[str, list[tuple[str,
 def read_label_file(path: Path, bad_lines: list[str] | None = None):
     """All label lines of ``path``; with ``bad_lines`` given, malformed lines are recorded there
     and skipped instead of raising."""
-    if not path.is_file():
-        raise DataError(f"{path}: label file not found")
-    out = []
-    with open(path) as f:
-        for lineno, line in enumerate(f, 1):
-            if not line.strip():
-                continue
-            try:
-                out.append(parse_label_line(line, path, lineno))
-            except DataError as e:
-                if bad_lines is None:
-                    raise
-                bad_lines.append(str(e))
-    return out
+    return parse_lines(path, parse_label_line, "label file", bad_lines)
 
 
 def tile_latlon(name: str) -> tuple[float, float]:
