@@ -24,11 +24,9 @@ def build_model(cfg) -> torch.nn.Module:
     return real_build(cfg)
 
 
-def required_targets(cfg):
-    try:
-        from geosem.losses.objective import required_targets as req
-    except ImportError:
-        return None
+def required_targets(cfg) -> set[str]:
+    from geosem.losses.objective import required_targets as req
+
     return req(cfg)
 
 
@@ -86,10 +84,8 @@ def worker_init(worker_id: int) -> None:
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    try:
-        from geosem.data.io import worker_init as data_worker_init
-    except ImportError:
-        return
+    from geosem.data.io import worker_init as data_worker_init
+
     data_worker_init(worker_id)
 
 
@@ -98,10 +94,8 @@ def _worker_init(workers: int):
     parent fork-safe for OpenCV first (:func:`geosem.data.io.before_fork`)."""
     if not workers:
         return None
-    try:
-        from geosem.data.io import before_fork
-    except ImportError:
-        return worker_init
+    from geosem.data.io import before_fork
+
     before_fork(workers)
     return worker_init
 
