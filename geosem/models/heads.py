@@ -5,6 +5,10 @@ Height modes (``model.height_mode``, registry ``HEIGHT_MODES``), all returning
 
 - ``radial`` (Geo-FG^2, GS-FG^2): ``w = ell`` (eq. radial-weight), no vertical head, **not**
   renormalised over the heights;
+- ``radial_normalised`` (non-default, not in the paper): ``w = ell / max(sum_k ell, tau)``; with
+  exact depth the raw ``ell`` is ~0 in most columns (fixed query heights rarely lie on a
+  surface: the road is 2.5 m below the camera), this keeps the column
+  mass at 1 wherever the likelihood has at least ``tau = model.radial_norm_floor``;
 - ``uniform`` (Sem-FG^2): ``w = 1 / n_z`` at valid queries (the column mean, invalid heights
   reading zero);
 - ``learned_softmax`` (FG^2-dagger, the FG^2 reference): a per-query head predicts a logit from
@@ -45,6 +49,28 @@ class RadialWeights(HeightAggregator):
         if likelihood is None:
             raise ValueError("height_mode 'radial' needs the radial likelihood")
         return likelihood
+
+
+@HEIGHT_MODES.register("radial_normalised")
+class RadialNormalisedWeights(HeightAggregator):
+    """Non-default (not in the paper): ``w = ell / max(sum_k ell, tau)`` over the valid heights of
+    each column, ``tau = model.radial_norm_floor``. A column whose likelihood mass is at least
+    ``tau`` gets weights summing to 1 (as ``learned_softmax`` does); an (almost) empty column
+    stays (almost) empty."""
+
+    needs_radial = True
+
+    def __init__(self, cfg_model: Any, channels: int) -> None:
+        super().__init__(cfg_model, channels)
+        self.floor = float(cfg_model.radial_norm_floor)
+        if not self.floor > 0:
+            raise ValueError(f"model.radial_norm_floor must be > 0, got {self.floor}")
+
+    def weights(self, lifter, feat, lg, likelihood):
+        if likelihood is None:
+            raise ValueError("height_mode 'radial_normalised' needs the radial likelihood")
+        ell = likelihood * lg.valid.to(likelihood.dtype)
+        return ell / ell.sum(-1, keepdim=True).clamp_min(self.floor)
 
 
 @HEIGHT_MODES.register("uniform")
