@@ -8,7 +8,7 @@ import torch
 from geosem.models.registry import BACKENDS, ENCODERS, HEIGHT_MODES, build_model, register_all
 from geosem.models.testing import TINY_SIZES, random_batch, tiny_config
 
-ENCODER_NAMES = ["cnn_small", "dinov2", "pointwise"]
+ENCODER_NAMES = ["cnn_circ", "cnn_small", "dinov2", "pointwise"]
 MODES = ["radial", "uniform", "learned_softmax"]
 CONTRACT = ["desc_grd", "desc_sat", "valid_grd", "valid_sat", "sem_logits_grd", "sem_logits_sat",
             "weights", "dustbin"]

@@ -273,6 +273,7 @@ class CrossViewDataset(torch.utils.data.Dataset):
             "gt_yaw_deg": torch.tensor(m.yaw_deg, dtype=torch.float32),
             "gt_rowcol_px": torch.tensor(m.rowcol_native(), dtype=torch.float32),
             "sat_native_px": torch.tensor(m.sat_native_px, dtype=torch.int64),
+            "grd_roll_cols": torch.tensor(m.roll_cols, dtype=torch.int64),
         }
         for k, v in m.extra.items():
             out[k] = torch.tensor(v, dtype=torch.float32)

@@ -21,7 +21,7 @@ def foreign_backend_key(key: str, backend: str) -> bool:
 
 @dataclass
 class EncoderConfig:
-    name: str = "cnn_small"  # registered encoder: dinov2 | cnn_small | pointwise (tests / debugging)
+    name: str = "cnn_small"  # registered: dinov2 | cnn_small | cnn_circ | pointwise (tests / debugging)
     path: str = ""  # local folder with DINOv2 weights (from_pretrained, local files only)
     channels: int = 64  # output channels (1024 for DINOv2 ViT-L/14); checked against the encoder
     radial_blocks: list[int] = field(default_factory=lambda: [11, 23])  # DINOv2 blocks for the radial head
@@ -30,6 +30,8 @@ class EncoderConfig:
     init_seed: int = 0  # seed of the deterministic random init (cnn_small, pointwise, hf_config)
     hf_config: dict[str, Any] = field(default_factory=dict)  # dinov2: random-init Dinov2Config kwargs
     # instead of loading `path` (tests and benchmarks only; never downloads anything)
+    cache: bool = False  # memoise the frozen encoder's features per image (geosem/models/featcache.py)
+    cache_dir: str = "data_cache/features"  # where the feature cache lives (one folder per encoder)
 
 
 @dataclass

@@ -57,7 +57,9 @@ class Encoder(nn.Module):
         """What a checkpoint records instead of frozen weights."""
         return {"name": type(self).__name__}
 
-    def forward(self, images: torch.Tensor, with_radial: bool = True) -> dict[str, Any]:
+    roll_equivariant: bool = False  # exactly equivariant to circular rolls by `stride` pixels
+
+    def forward(self, images: torch.Tensor, with_radial: bool = True, wrap: bool = False) -> dict[str, Any]:
         if images.dim() != 4 or images.shape[1] != 3:
             raise ValueError(f"encoder input must be [B, 3, H, W] in [0, 1], got {list(images.shape)}")
         x = self._fit_stride(images)
@@ -65,6 +67,8 @@ class Encoder(nn.Module):
             x = (x - self.mean.to(x)) / self.std.to(x)
         grad = contextlib.nullcontext() if self.trainable else torch.no_grad()
         with grad:
+            if self.roll_equivariant:
+                return self.features(x, with_radial, wrap=wrap)
             return self.features(x, with_radial)
 
     def _fit_stride(self, x: torch.Tensor) -> torch.Tensor:
@@ -123,6 +127,89 @@ class CNNSmall(Encoder):
             x = block(x)
             outs.append(x)
         return {"appearance": self.proj(x), "radial_feats": outs[2:] if with_radial else []}
+
+
+class _CircConv(nn.Module):
+    """3x3 convolution, GroupNorm, GELU; padded circularly along the width when ``wrap`` (a
+    360-degree panorama) and with zeros otherwise (rows; tiles and pinhole images)."""
+
+    def __init__(self, c_in: int, c_out: int, stride: int, dilation: int = 1) -> None:
+        super().__init__()
+        self.pad = dilation
+        self.conv = nn.Conv2d(c_in, c_out, 3, stride=stride, dilation=dilation)
+        self.norm = nn.GroupNorm(8, c_out)
+
+    def forward(self, x: torch.Tensor, wrap: bool) -> torch.Tensor:
+        p = self.pad
+        x = F.pad(x, (p, p, 0, 0), mode="circular" if wrap else "constant")
+        x = F.pad(x, (0, 0, p, p))
+        return F.gelu(self.norm(self.conv(x)))
+
+
+@ENCODERS.register("cnn_circ")
+class CNNCirc(Encoder):
+    """A small stride-8 CNN that is exactly equivariant to circular panorama rolls by whole
+    multiples of 8 pixels (``roll_equivariant``): every convolution pads the width circularly
+    for panoramas, GroupNorm pools over the whole map. Five 3x3 blocks (strides 2, 2, 2, 1, 1;
+    the last dilated by 2; 32-48-64-64-64 channels) and a 1x1 projection; the radial head reads
+    the projected map. Frozen and loaded from ``model.encoder.path`` (a ``geosem
+    pretrain-encoder`` output: ``encoder.safetensors``), or random from ``init_seed`` when the
+    path is empty. This equivariance is what lets the feature cache (``model.encoder.cache``)
+    serve any roll from ``stride`` cached sub-column offsets (docs/model.md)."""
+
+    stride = 8
+    roll_equivariant = True
+
+    def __init__(self, cfg: Any) -> None:
+        super().__init__(cfg)
+        self.blocks = nn.ModuleList([
+            _CircConv(3, 32, 2), _CircConv(32, 48, 2), _CircConv(48, 64, 2),
+            _CircConv(64, 64, 1), _CircConv(64, 64, 1, dilation=2),
+        ])
+        self.proj = nn.Conv2d(64, int(cfg.channels), 1)
+        self.out_channels = int(cfg.channels)
+        self.radial_channels = [int(cfg.channels)]
+        self.path = str(cfg.path)
+        self.weights_sha256 = ""
+        _seeded_init(self, cfg.init_seed)
+        if self.path:
+            self.load_weights(self.path)
+        self.finish(cfg)
+
+    def load_weights(self, path: str) -> None:
+        """Load ``encoder.safetensors`` (a file, or the folder holding it) written by
+        ``geosem pretrain-encoder``; a shape or key mismatch names the file."""
+        import hashlib
+        from pathlib import Path
+
+        from safetensors.torch import load_file
+
+        f = Path(path).expanduser()
+        f = f / "encoder.safetensors" if f.is_dir() else f
+        if not f.is_file():
+            raise FileNotFoundError(
+                f"model.encoder.path={path}: no encoder.safetensors there; write one with "
+                "`geosem pretrain-encoder` (docs/model.md) or leave the path empty for a random encoder"
+            )
+        state = load_file(str(f))
+        try:
+            missing, unexpected = self.load_state_dict(state, strict=False)
+        except RuntimeError as e:  # a shape mismatch
+            raise ValueError(f"{f}: does not fit encoder 'cnn_circ' with channels={self.out_channels}: "
+                             f"{str(e).splitlines()[-1].strip()}") from None
+        if missing or unexpected:
+            raise ValueError(f"{f}: does not fit encoder 'cnn_circ' with channels={self.out_channels}: "
+                             f"missing {missing[:4]}, unexpected {unexpected[:4]}")
+        self.weights_sha256 = hashlib.sha256(f.read_bytes()).hexdigest()
+
+    def reference(self) -> dict[str, str]:
+        return {"name": "cnn_circ", "path": self.path, "weights_sha256": self.weights_sha256}
+
+    def features(self, x: torch.Tensor, with_radial: bool, wrap: bool = False) -> dict[str, Any]:
+        for block in self.blocks:
+            x = block(x, wrap)
+        f = self.proj(x)
+        return {"appearance": f, "radial_feats": [f] if with_radial else []}
 
 
 @ENCODERS.register("pointwise")

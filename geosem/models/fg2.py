@@ -20,7 +20,7 @@ from torch import nn
 from geosem.geometry import BEVGrid
 from geosem.models.encoders import build_encoder
 from geosem.models.heads import SatelliteBranch, SemanticHead
-from geosem.models.lifting import Lifter
+from geosem.models.lifting import Lifter, batch_camera
 from geosem.models.planar import GroundBranch, GroundProjection
 from geosem.models.projectors import build_projector
 from geosem.models.radial import RadialHead, radial_likelihood
@@ -69,6 +69,11 @@ class GSFG2(nn.Module):
         m = self.cfg.model
         self.grid = bev_grid(m.grid)
         self.encoder = build_encoder(m.encoder)
+        self.feature_cache = None
+        if bool(m.encoder.cache):
+            from geosem.models.featcache import FeatureCache
+
+            self.feature_cache = FeatureCache(self.encoder, str(m.encoder.cache_dir))
         c, d = self.encoder.out_channels, int(m.descriptor_dim)
         self.lifter = Lifter(self.grid, m.lift_chunk, m.lift_checkpoint)
         self.lifting = LIFTINGS.get(str(m.lifting), "model.lifting")(m, c, self.grid)
@@ -91,10 +96,16 @@ class GSFG2(nn.Module):
         self.bf16 = str(self.cfg.train.mixed_precision) == "bf16"
 
     # ------------------------------------------------------------ features
-    def encode(self, images: torch.Tensor, with_radial: bool = True) -> dict[str, Any]:
-        """The shared encoder in the feature region; outputs cast to float32 after it."""
+    def encode(self, images: torch.Tensor, with_radial: bool = True, wrap: bool = False,
+               rolls: torch.Tensor | None = None) -> dict[str, Any]:
+        """The shared encoder in the feature region; outputs cast to float32 after it. ``wrap``:
+        360-degree panoramas (circular padding for roll-equivariant encoders); ``rolls``: their
+        roll in columns, for the feature cache (``model.encoder.cache``)."""
         with feature_region(images.device, self.bf16):
-            out = self.encoder(images, with_radial)
+            if self.feature_cache is not None:
+                out = self.feature_cache.features(images, with_radial, wrap, rolls)
+            else:
+                out = self.encoder(images, with_radial, wrap=wrap)
         radial = [f.float() for f in out["radial_feats"]]
         return {"appearance": out["appearance"].float(), "radial_feats": radial}
 
@@ -125,7 +136,8 @@ class GSFG2(nn.Module):
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
         check_images(batch)
         grd, sat = batch["grd"], batch["sat"]
-        f_grd = self.encode(grd, with_radial=self.radial is not None)
+        pano = batch_camera(batch) == "equirect"
+        f_grd = self.encode(grd, self.radial is not None, wrap=pano, rolls=batch.get("grd_roll_cols"))
         f_sat = self.encode(sat, with_radial=False)
         with fp32_region(grd.device):
             pred = self.ground_bev(f_grd, batch)
