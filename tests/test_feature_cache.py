@@ -74,3 +74,28 @@ def test_cache_refuses_a_trainable_or_non_equivariant_encoder(tmp_path):
     with pytest.raises(ValueError, match="roll-equivariant"):
         FeatureCache(small, tmp_path).features(torch.rand(1, 3, 32, 64), True, wrap=True,
                                                rolls=torch.tensor([3]))
+
+
+def test_oracle_encoder_reads_the_semantic_targets_and_trains_the_rest():
+    from geosem.models.testing import random_batch, tiny_config
+    from geosem.train.build import build_model
+
+    cfg = tiny_config("cnn_small", "radial",
+                      **{"model.encoder.name": "oracle_sem", "model.encoder.channels": 4})
+    model = build_model(cfg).train()
+    batch = random_batch(2, (32, 64), (32, 32), "equirect")
+    batch["tgt_grd_sem"] = torch.zeros(2, 3, 32, 64)
+    batch["tgt_grd_sem"][:, 0, 16:] = 1.0  # paved below the horizon, sky above
+    batch["tgt_sat_sem"] = torch.zeros(2, 3, 32, 32)
+    batch["tgt_sat_sem"][:, 1] = 1.0
+    feats = model.encoder.from_targets(batch["tgt_grd_sem"], True)["appearance"]
+    assert feats.shape == (2, 4, 4, 8)
+    assert torch.equal(feats[:, 0, 2:], torch.ones(2, 2, 8))
+    assert torch.equal(feats[:, 3, :2], torch.ones(2, 2, 8))
+    pred = model(batch)
+    sum(v.float().sum() for v in pred.values() if torch.is_tensor(v) and v.requires_grad).backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.parameters())
+    import pytest
+
+    with pytest.raises(ValueError, match="semantic targets"):
+        model.encoder(batch["grd"])

@@ -8,7 +8,7 @@ import torch
 from geosem.models.registry import BACKENDS, ENCODERS, HEIGHT_MODES, build_model, register_all
 from geosem.models.testing import TINY_SIZES, random_batch, tiny_config
 
-ENCODER_NAMES = ["cnn_circ", "cnn_small", "dinov2", "pointwise"]
+ENCODER_NAMES = ["cnn_circ", "cnn_small", "dinov2", "oracle_sem", "pointwise"]
 MODES = ["radial", "uniform", "learned_softmax"]
 CONTRACT = ["desc_grd", "desc_sat", "valid_grd", "valid_sat", "sem_logits_grd", "sem_logits_sat",
             "weights", "dustbin"]
@@ -47,7 +47,8 @@ def test_registries_cover_the_variants():
     assert "fg2" in BACKENDS
 
 
-@pytest.mark.parametrize("encoder", ENCODER_NAMES)
+# oracle_sem reads targets, not images: tests/test_feature_cache.py
+@pytest.mark.parametrize("encoder", [e for e in ENCODER_NAMES if e != "oracle_sem"])
 @pytest.mark.parametrize("mode", MODES)
 def test_forward_backward(encoder, mode):
     model = _model(encoder, mode).train()
@@ -163,7 +164,7 @@ def test_pinhole_forward_marks_cells_behind_invalid():
 
 def test_unknown_names_list_choices():
     # the config check (valid: ...) or the registry (known: ...) names every choice
-    with pytest.raises(ValueError, match="(known|valid): cnn_small, dinov2, pointwise"):
+    with pytest.raises(ValueError, match="(known|valid): cnn_circ, cnn_small, dinov2, oracle_sem, pointwise"):
         _model("resnet")
     known = ("(known|valid): learned_radial_gate, learned_softmax, radial, radial_normalised, "
              "radial_vertical, uniform")

@@ -43,6 +43,8 @@ def required_targets(cfg) -> set[str]:
         kinds |= {"grd_depth", "sat_height"}
     if cfg.loss.semantic or cfg.loss.hard_negative:
         kinds |= {"grd_depth", "grd_sem", "sat_sem"}  # ground semantics are lifted with the depth
+    if str(cfg.model.encoder.name) == "oracle_sem":  # the diagnostic encoder reads them as features
+        kinds |= {"grd_sem", "sat_sem"}
     return kinds
 
 

@@ -212,6 +212,38 @@ class CNNCirc(Encoder):
         return {"appearance": f, "radial_feats": [f] if with_radial else []}
 
 
+@ENCODERS.register("oracle_sem")
+class OracleSemantics(Encoder):
+    """Diagnostic upper bound, never a method: the "features" of each view are its exact
+    semantic targets (``tgt_grd_sem`` / ``tgt_sat_sem``: paved, building, vegetation and a fourth
+    channel ``1 - sum``, i.e. sky / other), area-averaged onto the stride-8 grid a real encoder
+    would give. The lifting, projector, matcher and solver are the model's own and are trained
+    as usual, so a model with this encoder bounds what perfect class features can reach.
+    ``forward`` on images is refused; the model calls :meth:`from_targets`."""
+
+    stride = 8
+    oracle = True
+
+    def __init__(self, cfg: Any) -> None:
+        super().__init__(cfg)
+        self.out_channels = 4
+        self.radial_channels = [4]
+        if self.trainable:
+            raise ValueError("model.encoder.name=oracle_sem has nothing to train: "
+                             "set model.encoder.trainable=false")
+        self.finish(cfg)
+
+    def from_targets(self, sem: torch.Tensor, with_radial: bool) -> dict[str, Any]:
+        sem = sem.float()
+        x = torch.cat([sem, (1.0 - sem.sum(1, keepdim=True)).clamp(min=0.0)], dim=1)
+        h, w = x.shape[-2:]
+        f = F.adaptive_avg_pool2d(x, (max(1, round(h / 8)), max(1, round(w / 8))))
+        return {"appearance": f, "radial_feats": [f] if with_radial else []}
+
+    def features(self, x: torch.Tensor, with_radial: bool) -> dict[str, Any]:
+        raise ValueError("encoder 'oracle_sem' reads the batch's semantic targets, not images")
+
+
 @ENCODERS.register("pointwise")
 class Pointwise(Encoder):
     """2x2 average pooling and a 1x1 conv: exactly equivariant to whole-column panorama rolls

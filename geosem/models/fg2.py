@@ -137,8 +137,12 @@ class GSFG2(nn.Module):
         check_images(batch)
         grd, sat = batch["grd"], batch["sat"]
         pano = batch_camera(batch) == "equirect"
-        f_grd = self.encode(grd, self.radial is not None, wrap=pano, rolls=batch.get("grd_roll_cols"))
-        f_sat = self.encode(sat, with_radial=False)
+        if getattr(self.encoder, "oracle", False):  # diagnostic upper bound (encoder oracle_sem)
+            f_grd = self.encoder.from_targets(batch["tgt_grd_sem"], self.radial is not None)
+            f_sat = self.encoder.from_targets(batch["tgt_sat_sem"], False)
+        else:
+            f_grd = self.encode(grd, self.radial is not None, wrap=pano, rolls=batch.get("grd_roll_cols"))
+            f_sat = self.encode(sat, with_radial=False)
         with fp32_region(grd.device):
             pred = self.ground_bev(f_grd, batch)
             bev = pred.pop("bev")

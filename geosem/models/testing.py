@@ -13,6 +13,7 @@ TINY_DINOV2 = dict(
 # ground / satellite input sizes per encoder that give small feature maps
 TINY_SIZES = {
     "dinov2": ((70, 140), (42, 42)), "cnn_small": ((32, 64), (32, 32)), "pointwise": ((16, 32), (16, 16)),
+    "cnn_circ": ((32, 64), (32, 32)), "oracle_sem": ((32, 64), (32, 32)),
 }
 
 
