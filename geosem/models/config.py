@@ -32,6 +32,10 @@ class EncoderConfig:
     # instead of loading `path` (tests and benchmarks only; never downloads anything)
     cache: bool = False  # memoise the frozen encoder's features per image (geosem/models/featcache.py)
     cache_dir: str = "data_cache/features"  # where the feature cache lives (one folder per encoder)
+    # cnn_circ: > 0 makes `geosem train` / `geosem demo` run `geosem pretrain-encoder` into `path`
+    # first (this many steps on this config's training cities; cached: done once per settings)
+    pretrain_steps: int = 0
+    pretrain_batch: int = 8
 
 
 @dataclass

@@ -217,8 +217,9 @@ class OracleSemantics(Encoder):
     """Diagnostic upper bound, never a method: the "features" of each view are its exact
     semantic targets (``tgt_grd_sem`` / ``tgt_sat_sem``: paved, building, vegetation and a fourth
     channel ``1 - sum``, i.e. sky / other), area-averaged onto the stride-8 grid a real encoder
-    would give. The lifting, projector, matcher and solver are the model's own and are trained
-    as usual, so a model with this encoder bounds what perfect class features can reach.
+    would give, zero-padded to ``channels`` (so any lifting width works). The lifting,
+    projector, matcher and solver are the model's own and are trained as usual, so a model with
+    this encoder bounds what perfect class features can reach.
     ``forward`` on images is refused; the model calls :meth:`from_targets`."""
 
     stride = 8
@@ -226,8 +227,11 @@ class OracleSemantics(Encoder):
 
     def __init__(self, cfg: Any) -> None:
         super().__init__(cfg)
-        self.out_channels = 4
-        self.radial_channels = [4]
+        self.out_channels = int(cfg.channels)
+        self.radial_channels = [self.out_channels]
+        if self.out_channels < 4:
+            raise ValueError(f"model.encoder.name=oracle_sem needs model.encoder.channels >= 4, "
+                             f"got {cfg.channels}")
         if self.trainable:
             raise ValueError("model.encoder.name=oracle_sem has nothing to train: "
                              "set model.encoder.trainable=false")
@@ -238,6 +242,7 @@ class OracleSemantics(Encoder):
         x = torch.cat([sem, (1.0 - sem.sum(1, keepdim=True)).clamp(min=0.0)], dim=1)
         h, w = x.shape[-2:]
         f = F.adaptive_avg_pool2d(x, (max(1, round(h / 8)), max(1, round(w / 8))))
+        f = F.pad(f, (0, 0, 0, 0, 0, self.out_channels - 4))
         return {"appearance": f, "radial_feats": [f] if with_radial else []}
 
     def features(self, x: torch.Tensor, with_radial: bool) -> dict[str, Any]:

@@ -113,6 +113,28 @@ def _check_resumed_config(ckpt: Path, cfg, extend: bool) -> list[str]:
     return check_resume_config(saved, cfg, ckpt, extend=extend)
 
 
+def ensure_encoder(cfg) -> None:
+    """Pretrain the frozen ``cnn_circ`` into ``model.encoder.path`` when the config asks for it
+    (``model.encoder.pretrain_steps > 0``); a no-op when it is there with the same settings."""
+    enc = cfg.model.encoder
+    if str(enc.name) != "cnn_circ" or int(enc.pretrain_steps) <= 0:
+        return
+    if not str(enc.path):
+        raise ValueError("model.encoder.pretrain_steps > 0 needs model.encoder.path "
+                         "(where to write the encoder)")
+    from devices import dist_env
+
+    if not dist_env().is_main:
+        if not (Path(str(enc.path)) / "encoder.safetensors").is_file():
+            raise FileNotFoundError(f"model.encoder.path {enc.path} has no encoder.safetensors; run "
+                                    "`geosem pretrain-encoder` before a multi-process launch")
+        return
+    from geosem.models.pretrain import pretrain
+
+    pretrain(cfg, Path(str(enc.path)), steps=int(enc.pretrain_steps), batch=int(enc.pretrain_batch),
+             seed=int(enc.init_seed), log=lambda m: print(m, file=sys.stderr))
+
+
 def ensure_synthetic(cfg) -> None:
     """Generate ``data.synth_preset`` under the dataset root's parent when the root is absent."""
     preset, root = cfg.data.synth_preset, Path(cfg.data.root)
@@ -220,6 +242,7 @@ def _train_locked(cfg, run_dir: Path, resume, stop_at_step: int, extend: bool, l
     if resume == "auto" and ckpt is None:
         LOG.info("--resume auto: no checkpoint in %s, starting from scratch", run_dir)
     ensure_synthetic(cfg)
+    ensure_encoder(cfg)
     trainer = Trainer(cfg, run_dir, resume=ckpt, stop_at_step=stop_at_step, extend=extend)
     LOG.info("run directory %s (TensorBoard: tensorboard --logdir %s)", run_dir, run_dir / "tb")
     return fit(trainer)
