@@ -434,7 +434,7 @@ def summary(r: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="vigor_cross_unknown_gs_fg2",
-                    help="experiment config: a shipped name (geosem/configs) or a YAML path; its model, "
+                    help="experiment config: a shipped name (configs/) or a YAML path; its model, "
                          "sizes and batch are what is measured")
     ap.add_argument("--device", default="auto", help="auto | cuda[:i] | npu[:i] | cpu")
     ap.add_argument("--encoder-path", default="", help="local DINOv2 weights (default: random ViT-L/14)")

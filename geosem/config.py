@@ -5,9 +5,10 @@ A config is the structured :class:`Config` (sections ``run``, ``data``, ``model`
 relative to itself) and ``key=value`` overrides. A mistyped key fails at start-up with the
 list of valid keys at that level.
 
-The experiment configs ship with the package (``geosem/configs/*.yaml``, :data:`CONFIG_DIR`):
+The experiment configs are the top-level ``configs/*.yaml`` (study files in ``configs/studies/``),
+shipped inside the package by ``pip install .`` (:data:`CONFIG_DIR`, :data:`STUDY_DIR`):
 ``--config`` takes a file path, a shipped config's name (``tiny``, ``vigor_cross_unknown_gs_fg2``)
-or the historical ``configs/<name>.yaml`` spelling (see :func:`resolve_config_path`).
+or the ``configs/<name>.yaml`` spelling from any directory (see :func:`resolve_config_path`).
 """
 
 from __future__ import annotations
@@ -49,35 +50,52 @@ class ConfigError(ValueError):
     """A config file or override that does not fit the typed defaults."""
 
 
-CONFIG_DIR = Path(__file__).resolve().parent / "configs"  # the shipped experiment configs
-_CHECKOUT_CONFIGS = Path(__file__).resolve().parents[1] / "configs"  # where they lived before
+_PACKAGED_CONFIGS = Path(__file__).resolve().parent / "configs"  # an install: the package data
+_CHECKOUT_CONFIGS = Path(__file__).resolve().parents[1] / "configs"  # a source checkout / editable install
+# the shipped experiment configs: the top-level configs/ of the checkout, mapped into the package
+# as geosem/configs/ by `pip install .` (pyproject.toml's package-dir); study files apart
+CONFIG_DIR = _PACKAGED_CONFIGS if _PACKAGED_CONFIGS.is_dir() else _CHECKOUT_CONFIGS
+STUDY_DIR = CONFIG_DIR / "studies"
+# spellings of a config's folder that name the shipped one from any working directory: the
+# checkout's (configs/, configs/studies/) and the configs' former home inside the package
+_SHIPPED_SPELLINGS = (Path("configs"), Path("configs/studies"), Path("geosem/configs"))
 
 
 def config_names() -> list[str]:
-    """Names of the shipped configs (``tiny``, ``demo``, ``vigor_cross_unknown_gs_fg2``, ...)."""
+    """Names of the shipped training configs (``tiny``, ``demo``, ``vigor_cross_unknown_gs_fg2``, ...)."""
     return sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
+
+
+def study_names() -> list[str]:
+    """Names of the shipped study files (``study_smoke``, ``study_ablation``, ...)."""
+    return sorted(p.stem for p in STUDY_DIR.glob("*.yaml"))
 
 
 def resolve_config_path(spec: str | Path) -> Path:
     """The YAML file ``spec`` names.
 
-    In order: an existing file; a shipped config's name (``tiny`` or ``tiny.yaml``); a missing
-    ``configs/<name>.yaml`` relative to the working directory or the source checkout (the
-    configs' former place) -> the shipped file of that name. Anything else is a ConfigError
-    listing the shipped names.
+    In order: an existing file; a shipped config's or study file's name (``tiny``,
+    ``tiny.yaml``, ``study_smoke``); a missing ``configs/<name>.yaml`` /
+    ``configs/studies/<name>.yaml`` relative to the working directory or the source checkout
+    (also the former ``geosem/configs/<name>.yaml``) -> the shipped file of that name. Anything
+    else is a ConfigError listing the shipped names.
     """
     path = Path(spec)
     if path.is_file():
         return path
     name = path.name if path.suffix in (".yaml", ".yml") else path.name + ".yaml"
-    shipped = CONFIG_DIR / name
     bare = len(path.parts) == 1
-    old_home = path.parent.resolve() in (Path.cwd().resolve() / "configs", _CHECKOUT_CONFIGS) or (
-        not path.is_absolute() and path.parent == Path("configs"))
-    if (bare or old_home) and shipped.is_file():
-        return shipped
+    parent = path.parent.resolve()
+    old_home = parent in (_CHECKOUT_CONFIGS, _CHECKOUT_CONFIGS / "studies") or any(
+        parent == (Path.cwd() / s).resolve() or (not path.is_absolute() and path.parent == s)
+        for s in _SHIPPED_SPELLINGS)
+    if bare or old_home:
+        for shipped in (CONFIG_DIR / name, STUDY_DIR / name):
+            if shipped.is_file():
+                return shipped
     raise ConfigError(f"config {str(spec)!r} not found: neither a file nor a shipped config; shipped "
-                      f"configs ({CONFIG_DIR}): {', '.join(config_names())}")
+                      f"configs ({CONFIG_DIR}): {', '.join(config_names())}; study files ({STUDY_DIR}): "
+                      f"{', '.join(study_names())}")
 
 
 def _valid_keys(node: Any, dotted: str) -> list[str]:

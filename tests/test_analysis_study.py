@@ -9,7 +9,7 @@ import pytest
 
 from geosem.analysis.study import plan_runs
 from geosem.analysis.study_config import load_study
-from geosem.config import CONFIG_DIR, ConfigError
+from geosem.config import STUDY_DIR, ConfigError
 
 pytestmark = pytest.mark.slow
 
@@ -78,7 +78,7 @@ def test_smoke_study_end_to_end_resume_and_changed_definition(tmp_path, monkeypa
     assert "fg2_dagger/seed0" in err and "another definition" in err and "train.max_steps: 2 -> 3" in err
 
 
-@pytest.mark.parametrize("name", sorted(p.stem for p in CONFIG_DIR.glob("study_*.yaml")))
+@pytest.mark.parametrize("name", sorted(p.stem for p in STUDY_DIR.glob("study_*.yaml")))
 def test_shipped_study_files_plan(name, tmp_path):
     study = load_study(name)
     runs = plan_runs(study, tmp_path)

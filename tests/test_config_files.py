@@ -1,4 +1,5 @@
-"""Configs ship with the package and are found by name, by path or by the old ``configs/`` spelling."""
+"""Configs live in the top-level configs/ (study files in configs/studies/), ship with the package and
+are found by name, by path or by the ``configs/<name>.yaml`` spelling from any directory."""
 
 from __future__ import annotations
 
@@ -10,7 +11,15 @@ from pathlib import Path
 
 import pytest
 
-from geosem.config import CONFIG_DIR, ConfigError, config_names, load_config, resolve_config_path
+from geosem.config import (
+    CONFIG_DIR,
+    STUDY_DIR,
+    ConfigError,
+    config_names,
+    load_config,
+    resolve_config_path,
+    study_names,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -19,9 +28,21 @@ def test_config_found_by_name():
     assert resolve_config_path("vigor_cross_unknown_gs_fg2") == CONFIG_DIR / "vigor_cross_unknown_gs_fg2.yaml"
 
 
-def test_old_configs_spelling_maps_to_the_shipped_file(tmp_path, monkeypatch):
+def test_the_checkout_configs_are_the_shipped_ones():
+    assert CONFIG_DIR == ROOT / "configs" and STUDY_DIR == ROOT / "configs" / "studies"
+
+
+@pytest.mark.parametrize("spec", ["configs/tiny.yaml", "geosem/configs/tiny.yaml", "tiny.yaml"])
+def test_configs_spelling_maps_to_the_shipped_file_from_anywhere(spec, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    assert resolve_config_path("configs/tiny.yaml") == CONFIG_DIR / "tiny.yaml"
+    assert resolve_config_path(spec) == CONFIG_DIR / "tiny.yaml"
+
+
+@pytest.mark.parametrize("spec", ["study_smoke", "configs/studies/study_smoke.yaml",
+                                  "configs/study_smoke.yaml"])
+def test_study_files_found_by_name_and_folder(spec, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert resolve_config_path(spec) == STUDY_DIR / "study_smoke.yaml"
 
 
 def test_an_existing_file_wins_over_a_shipped_name(tmp_path, monkeypatch):
@@ -35,11 +56,22 @@ def test_unknown_config_lists_the_shipped_names():
         resolve_config_path("no_such_config")
 
 
-def test_configs_live_in_the_package_only():
-    """A YAML added under a top-level configs/ folder would not ship with ``pip install .``."""
-    stray = sorted(p.name for p in (ROOT / "configs").glob("*.yaml")) if (ROOT / "configs").is_dir() else []
-    assert not stray, f"move {stray} to geosem/configs/ (configs are package data)"
+def test_configs_live_at_the_top_level_only():
+    """One copy in git: configs/ (training configs), configs/studies/ (study files); none in the package."""
+    assert not (ROOT / "geosem" / "configs").exists(), "configs live in the top-level configs/ only"
     assert {"tiny", "demo", "vigor_cross_unknown_gs_fg2"} <= set(config_names())
+    assert not [n for n in config_names() if n.startswith("study_")], "study files go to configs/studies/"
+    assert {"study_smoke", "study_ablation"} <= set(study_names())
+
+
+def test_pyproject_lists_every_package_and_maps_the_configs():
+    """packages is a list (a mapped folder cannot be found): it must name every package folder."""
+    tomllib = pytest.importorskip("tomllib")  # Python >= 3.11
+    tool = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    folders = {".".join(p.parent.relative_to(ROOT).parts) for top in ("geosem", "devices")
+               for p in (ROOT / top).rglob("__init__.py")}
+    assert set(tool["packages"]) == folders | {"geosem.configs", "geosem.configs.studies"}
+    assert tool["package-dir"] == {"geosem.configs": "configs", "geosem.configs.studies": "configs/studies"}
 
 
 @pytest.mark.slow
@@ -47,7 +79,7 @@ def test_non_editable_install_trains_tiny_from_another_directory(tmp_path):
     """``pip install .`` (into a target folder, no editable link) runs ``train --config tiny`` elsewhere."""
     src = tmp_path / "src"
     ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info")
-    for name in ("geosem", "devices"):
+    for name in ("geosem", "devices", "configs"):
         shutil.copytree(ROOT / name, src / name, ignore=ignore)
     for name in ("pyproject.toml", "README.md"):
         shutil.copy(ROOT / name, src / name)
@@ -56,6 +88,8 @@ def test_non_editable_install_trains_tiny_from_another_directory(tmp_path):
            "--no-index", "--target", str(target), str(src)]
     subprocess.run(pip, check=True, capture_output=True, text=True, cwd=tmp_path)
     assert (target / "geosem" / "configs" / "tiny.yaml").is_file()
+    assert (target / "geosem" / "configs" / "studies" / "study_smoke.yaml").is_file()
+    assert not (target / "configs").exists()  # mapped into the package, not a top-level folder
     work = tmp_path / "elsewhere"
     work.mkdir()
     env = {**os.environ, "PYTHONPATH": str(target), "OMP_NUM_THREADS": "1"}
@@ -68,8 +102,8 @@ def test_non_editable_install_trains_tiny_from_another_directory(tmp_path):
     code = ("import geosem; from geosem.config import resolve_config_path as r; "
             "from geosem.train.demo import DEFAULT_CONFIG; "
             "from geosem.train.cli_bench import case_overrides; "
-            "print(geosem.__file__, r(DEFAULT_CONFIG), r(case_overrides('paper')[0]))")
+            "print(geosem.__file__, r(DEFAULT_CONFIG), r(case_overrides('paper')[0]), r('study_smoke'))")
     probe = subprocess.run([sys.executable, "-c", code], cwd=work, env=env, capture_output=True, text=True,
                            check=True)
-    paths = probe.stdout.split()  # the package, the demo's and the bench's configs: all in the install
-    assert len(paths) == 3 and all(p.startswith(str(target)) for p in paths), paths
+    paths = probe.stdout.split()  # the package, the demo's, the bench's and a study file: all in the install
+    assert len(paths) == 4 and all(p.startswith(str(target)) for p in paths), paths

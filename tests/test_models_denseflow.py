@@ -264,7 +264,7 @@ def _train_cli(run_dir, resume=None, stop_at_step=0):
     over = [f"{k}={v}" for k, v in TINY.items() if k != "model.grid.extent"]
     over += ["run.deterministic=true", "train.global_batch=2", "train.max_steps=4", "data.num_workers=0",
              "train.val_every=4", "train.val_max_samples=4", "train.image_every=0", "train.ckpt_every=0"]
-    cfg = load_config(root / "geosem" / "configs" / "tiny.yaml", over)
+    cfg = load_config(root / "configs" / "tiny.yaml", over)
     return train_main(cfg, Path(run_dir), resume, stop_at_step)
 
 

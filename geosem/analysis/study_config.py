@@ -1,4 +1,4 @@
-"""The study file (``geosem/configs/study_*.yaml``): variants x seeds on one data preset.
+"""The study file (``configs/studies/study_*.yaml``): variants x seeds on one data preset.
 
 A variant is a training config plus ``key=value`` overrides, so any option can be listed. Every
 run of the study is ``<variant config> <- overrides <- preset/max_steps keys <- variant overrides

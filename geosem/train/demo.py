@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 HELP = "end-to-end demo: synthetic data, train GS-FG^2, evaluate, compare with a baseline"
-DEFAULT_CONFIG = "demo"  # a shipped config (geosem/configs/demo.yaml)
+DEFAULT_CONFIG = "demo"  # a shipped config (configs/demo.yaml)
 # FG^2-dagger as the study trains it: FG^2's learned cross-attention lifting (its per-query height
 # softmax), the FG^2 objective only (no GeoSem terms)
 DAGGER = ["model.lifting=fg2_cross_attention", "model.height_mode=learned_softmax", "loss.geometry=false",
