@@ -157,7 +157,7 @@ CASES = {"cpu": "synth_gs_fg2", "cpu_dagger": "synth_fg2_dagger", "paper": "vigo
 
 def _build(case: str, vitl: bool, precision: str, extra: list[str] | None = None):
     from geosem.config import load_config
-    from geosem.models.registry import build_model
+    from geosem.models.build import build_model
 
     path = CASES[case]  # a config name (load_config finds it)
     extra = list(extra or [])

@@ -47,7 +47,7 @@ _EXPORTS = {
     "to_fp32": "devices.precision",
     "DistEnv": "devices.dist",
     "dist_env": "devices.dist",
-    "dist_backend": "devices.dist",
+    "dist_backend": "devices.resolve",
     "rank": "devices.dist",
     "local_rank": "devices.dist",
     "world_size": "devices.dist",

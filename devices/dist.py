@@ -1,4 +1,4 @@
-"""Distributed helpers: backend per device, ranks from launcher variables, deterministic mode.
+"""Distributed helpers: the backend table per device type, ranks from launcher variables, deterministic mode.
 
 Ranks are read from the variables the launchers set, first match wins (the same lists as
 accelerate): torchrun / ``accelerate launch`` / deepspeed set ``RANK``, ``LOCAL_RANK``,
@@ -13,7 +13,8 @@ import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-BACKENDS = {"npu": "hccl", "cuda": "nccl", "cpu": "gloo"}
+BACKENDS = {"npu": "hccl", "cuda": "nccl", "cpu": "gloo"}  # device type -> torch.distributed backend
+# (devices.resolve.dist_backend maps a device spec: it needs the resolver, one floor up)
 RANK_VARS = ("RANK", "PMI_RANK", "OMPI_COMM_WORLD_RANK", "MV2_COMM_WORLD_RANK")
 LOCAL_RANK_VARS = ("LOCAL_RANK", "MPI_LOCALRANKID", "OMPI_COMM_WORLD_LOCAL_RANK", "MV2_COMM_WORLD_LOCAL_RANK")
 WORLD_SIZE_VARS = ("WORLD_SIZE", "PMI_SIZE", "OMPI_COMM_WORLD_SIZE", "MV2_COMM_WORLD_SIZE")
@@ -84,16 +85,6 @@ def local_rank() -> int:
 
 def world_size() -> int:
     return dist_env().world_size
-
-
-def dist_backend(device: object) -> str:
-    """``torch.distributed`` backend for a device: npu -> hccl, cuda -> nccl, cpu -> gloo."""
-    from devices.resolve import as_device_type
-
-    kind = as_device_type(device)
-    if kind not in BACKENDS:
-        raise ValueError(f"no distributed backend for device type {kind!r}; known: {', '.join(BACKENDS)}")
-    return BACKENDS[kind]
 
 
 def _process_group_exists() -> bool:

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import torch
 
-from devices.dist import dist_env
+from devices.dist import BACKENDS, dist_env
 from devices.npu import probe_npu
 
 DEVICE_TYPES = ("auto", "npu", "cuda", "cpu")
@@ -65,6 +65,14 @@ def as_device_type(device: object) -> str:
     if kind == "auto":
         return resolve_device("auto").type
     return kind
+
+
+def dist_backend(device: object) -> str:
+    """``torch.distributed`` backend for a device: npu -> hccl, cuda -> nccl, cpu -> gloo."""
+    kind = as_device_type(device)
+    if kind not in BACKENDS:
+        raise ValueError(f"no distributed backend for device type {kind!r}; known: {', '.join(BACKENDS)}")
+    return BACKENDS[kind]
 
 
 def _pick_index(kind: str, index: int | None, count: int) -> int:

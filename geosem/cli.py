@@ -3,7 +3,8 @@
 Each subcommand lives in its own module exposing ``HELP`` (one line), ``add_arguments(parser)``
 and ``run(args) -> int``. Only modules that are present are listed, so ``geosem --help`` shows
 only subcommands that work. ``TORCH_DEVICE_BACKEND_AUTOLOAD=0`` is set before anything can
-import torch (see ``devices``).
+import torch (see ``devices``). The CLI imports the model builder (:mod:`geosem.models.build`), so
+every config it loads has its ``model.*`` component names checked against the registries.
 """
 
 from __future__ import annotations
@@ -16,6 +17,9 @@ import argparse  # noqa: E402
 import importlib  # noqa: E402
 import importlib.util  # noqa: E402
 import sys  # noqa: E402
+
+# the model builder: registers the model.* choices (backend, encoder, ...) checked when a config loads
+import geosem.models.build  # noqa: E402, F401
 
 # subcommand -> module; listed in the order users meet them
 COMMANDS = {

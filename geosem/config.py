@@ -14,6 +14,7 @@ or the ``configs/<name>.yaml`` spelling from any directory (see :func:`resolve_c
 from __future__ import annotations
 
 import subprocess
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -160,32 +161,16 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     return cfg
 
 
-def _registry_choices() -> dict[str, Any]:
-    """Enumerated keys whose valid values live in a registry or a module table (read lazily)."""
+# Enumerated keys whose valid values a component registry knows. The typed config never imports
+# the models it configures: geosem.models.registry adds its registries here when it is imported
+# (the CLI and the model builder import it), so ``model.backend`` & co. are checked at load time
+# there; without it a bad name fails when the model is built, with the same list.
+_CHOICE_SOURCES: dict[str, Callable[[], list[str]]] = {}
 
-    def models(name: str):
-        def get() -> list[str]:
-            from geosem.models import registry
 
-            registry.register_all()
-            return getattr(registry, name).names() + (["toy"] if name == "BACKENDS" else [])
-        return get
-
-    def table(module: str, name: str):
-        def get() -> list[str]:
-            import importlib
-
-            return list(getattr(importlib.import_module(module), name))
-        return get
-
-    return {"model.backend": models("BACKENDS"), "model.encoder.name": models("ENCODERS"),
-            "model.height_mode": models("HEIGHT_MODES"), "model.lifting": models("LIFTINGS"),
-            "model.projector": models("PROJECTORS"),
-            "model.proj_norm": table("geosem.models.batchnorm", "PROJ_NORMS"),
-            "model.denseflow.norm": table("geosem.models.batchnorm", "PROJ_NORMS"),
-            "loss.vce_frame": table("geosem.losses.base", "VCE_FRAMES"),
-            "loss.depth_target": table("geosem.losses.geometry", "DEPTH_TARGETS"),
-            "loss.height_target": table("geosem.losses.geometry", "HEIGHT_TARGETS")}
+def add_choices(key: str, source: Callable[[], list[str]]) -> None:
+    """Check ``key`` (``model.backend``) against ``source()`` (read lazily) whenever a config loads."""
+    _CHOICE_SOURCES[key] = source
 
 
 def _class_choices(node: Any, prefix: str = "") -> dict[str, tuple[str, ...]]:
@@ -214,7 +199,7 @@ def check_choices(cfg: DictConfig) -> None:
         parse_device_spec(cfg.run.device)
     except ValueError as e:
         raise ConfigError(f"run.device: {e}") from None
-    tables: dict[str, Any] = {**_class_choices(cfg), **_registry_choices()}
+    tables: dict[str, Any] = {**_class_choices(cfg), **_CHOICE_SOURCES}
     for key, values in tables.items():
         value = OmegaConf.select(cfg, key, default=None)
         if value is None:

@@ -53,3 +53,23 @@ def test_save_resolved_and_diff(tmp_path):
     assert (tmp_path / "run" / "git_revision.txt").read_text().strip()
     assert load_config(path).train.lr == a.train.lr
     assert config_diff(a, b) == ["train.lr: 0.0001 -> 0.5"]
+
+
+def test_choice_tables_of_the_config_match_the_implementations():
+    """The typed config owns the names of the static tables (it imports no model / loss code)."""
+    from geosem.losses.config import LossConfig
+    from geosem.losses.geometry import DEPTH_TARGETS
+    from geosem.models.batchnorm import PROJ_NORMS
+    from geosem.models.config import DenseFlowConfig, ModelConfig
+
+    assert tuple(DEPTH_TARGETS) == LossConfig.CHOICES["depth_target"]
+    assert tuple(PROJ_NORMS) == ModelConfig.CHOICES["proj_norm"] == DenseFlowConfig.CHOICES["norm"]
+
+
+def test_model_names_are_checked_at_load_time_once_the_builder_is_imported():
+    import geosem.models.build  # noqa: F401  (what the CLI imports)
+
+    with pytest.raises(ConfigError, match="model.lifting='nope'.*known: .*fg2_cross_attention"):
+        load_config("tiny", ["model.lifting=nope"])
+    with pytest.raises(ConfigError, match="model.backend='nope'.*known: denseflow, fg2, viewbridge, toy"):
+        load_config("tiny", ["model.backend=nope"])

@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from geosem.models.registry import BACKENDS, ENCODERS, HEIGHT_MODES, build_model, register_all
+from geosem.models.build import build_model, register_all
+from geosem.models.registry import BACKENDS, ENCODERS, HEIGHT_MODES
 from geosem.models.testing import TINY_SIZES, random_batch, tiny_config
 
 ENCODER_NAMES = ["cnn_small", "dinov2", "pointwise"]

@@ -11,8 +11,9 @@ import torch
 
 from geosem.config import load_config
 from geosem.geometry import SE2, BEVGrid
+from geosem.models.build import build_model, register_all
 from geosem.models.denseflow import DenseFlow, ResNetFeatures, confidence_term, gt_flow
-from geosem.models.registry import BACKENDS, build_model, register_all
+from geosem.models.registry import BACKENDS
 from geosem.models.testing import random_batch, random_targets
 
 pytestmark = pytest.mark.usefixtures("one_thread")

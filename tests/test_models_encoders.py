@@ -6,8 +6,8 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
+from geosem.models.build import build_model
 from geosem.models.encoders import build_encoder
-from geosem.models.registry import build_model
 from geosem.models.testing import TINY_DINOV2, TINY_SIZES, random_batch, tiny_config
 
 pytestmark = pytest.mark.usefixtures("one_thread")

@@ -10,11 +10,11 @@ import pytest
 import torch
 
 from geosem.config import load_config
+from geosem.models.build import build_model
 from geosem.models.cross_attention import FG2Block
 from geosem.models.deformable import DeformableAttention, deformable_aggregate
 from geosem.models.lifting import Lifter
 from geosem.models.projectors import FG2Projector, LinearAttentionLayer, ResBlock
-from geosem.models.registry import build_model
 from geosem.models.testing import random_batch, tiny_config
 
 pytestmark = pytest.mark.usefixtures("one_thread")

@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from geosem.geometry import SE2, BEVGrid, roll_yaw_deg
+from geosem.models.build import build_model
 from geosem.models.lifting import Lifter
 from geosem.models.radial import bin_centres, interp_bins, radial_likelihood
-from geosem.models.registry import build_model
 from geosem.models.testing import random_batch, tiny_config
 
 PANO = {"camera": ["equirect"]}

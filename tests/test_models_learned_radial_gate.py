@@ -6,8 +6,8 @@ from __future__ import annotations
 import pytest
 import torch
 
+from geosem.models.build import build_model
 from geosem.models.heads import LearnedRadialGateWeights
-from geosem.models.registry import build_model
 from geosem.models.testing import TINY_SIZES, random_batch, tiny_config
 
 pytestmark = pytest.mark.usefixtures("one_thread")

@@ -10,7 +10,7 @@ import torch
 
 from geosem.config import CONFIG_DIR, load_config
 from geosem.geometry import SE2
-from geosem.models.registry import build_model
+from geosem.models.build import build_model
 from geosem.models.testing import TINY_DINOV2, random_batch, tiny_config
 
 CONFIGS = sorted(glob.glob(str(CONFIG_DIR / "synth_*fg2*.yaml"))

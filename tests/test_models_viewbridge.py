@@ -9,8 +9,8 @@ import torch
 from geosem.config import load_config
 from geosem.losses.objective import objective
 from geosem.matching import dual_softmax
+from geosem.models.build import build_model
 from geosem.models.planar import GroundBranch
-from geosem.models.registry import build_model
 from geosem.models.testing import TINY_SIZES, random_batch, random_targets, tiny_config
 from geosem.pose.predict import match_context, sampled_procrustes
 

@@ -12,7 +12,7 @@ import torch
 from geosem.config import load_config
 from geosem.geometry import BEVGrid
 from geosem.geometry.visibility import occlusion_depth
-from geosem.models.registry import build_model
+from geosem.models.build import build_model
 from geosem.models.testing import TINY_SIZES, random_batch, random_targets, tiny_config
 from geosem.models.viewbridge import GSViewBridge, SurfaceModel, ViewBridge
 from geosem.pose.predict import match_context

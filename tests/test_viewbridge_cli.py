@@ -16,7 +16,7 @@ VIEWBRIDGE = ["model.backend=viewbridge", "model.viewbridge.variant=viewbridge",
 
 
 def test_eval_heat_map_is_the_mass_weighted_pose_distribution(one_thread):
-    from geosem.models.registry import build_model
+    from geosem.models.build import build_model
     from geosem.pose.predict import match_context
     from geosem.train.evaluate import matching_heat
 

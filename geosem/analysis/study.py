@@ -21,13 +21,15 @@ import json
 import shutil
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 from geosem.analysis.study_config import (
     RANSAC_MODES,
+    Run,
     StudyConfig,
-    VariantSpec,
+    diagnose_dir,
+    eval_dir,
     run_overrides,
     variant_config_path,
 )
@@ -36,18 +38,6 @@ from geosem.config import ConfigError
 
 class StudyError(RuntimeError):
     """A study that cannot continue (changed definition, failed training)."""
-
-
-@dataclass
-class Run:
-    variant: VariantSpec
-    seed: int
-    dir: Path
-    cfg: object  # the resolved training config
-
-    @property
-    def key(self) -> str:
-        return f"{self.variant.name}/seed{self.seed}"
 
 
 def study_dir(study: StudyConfig, out: str | Path | None) -> Path:
@@ -192,14 +182,6 @@ def _train(run: Run, state: RunState) -> None:
             f"run {run.key}: training stopped with exit status {code}; rerun the study to continue"
         )
     state.mark("train", time.perf_counter() - t0 + state.data["stages"].get("train", {}).get("seconds", 0.0))
-
-
-def eval_dir(study: StudyConfig, run: Run, kind: str) -> Path:
-    return run.dir / f"eval_{kind}_{study.eval.split}"
-
-
-def diagnose_dir(study: StudyConfig, run: Run, kind: str) -> Path:
-    return run.dir / f"diagnose_{kind}_{study.diagnose.split}"
 
 
 def _evaluate(study: StudyConfig, run: Run, state: RunState, kind: str) -> None:

@@ -197,6 +197,30 @@ def variant_config_path(study: StudyConfig, v: VariantSpec) -> Path:
     return beside if beside.is_file() else resolve_config_path(v.config)
 
 
+@dataclass
+class Run:
+    """One (variant, seed) of a study: its run folder and resolved training config."""
+
+    variant: VariantSpec
+    seed: int
+    dir: Path
+    cfg: object  # the resolved training config
+
+    @property
+    def key(self) -> str:
+        return f"{self.variant.name}/seed{self.seed}"
+
+
+def eval_dir(study: StudyConfig, run: Run, kind: str) -> Path:
+    """Where the study's evaluation of ``run``'s ``kind`` (last / best) checkpoint goes."""
+    return run.dir / f"eval_{kind}_{study.eval.split}"
+
+
+def diagnose_dir(study: StudyConfig, run: Run, kind: str) -> Path:
+    """Where the study's diagnosis of ``run``'s ``kind`` checkpoint goes."""
+    return run.dir / f"diagnose_{kind}_{study.diagnose.split}"
+
+
 def run_overrides(study: StudyConfig, v: VariantSpec, seed: int) -> list[str]:
     return (
         study.common_overrides() + list(v.overrides) + [f"run.seed={seed}", f"run.name={v.name}_seed{seed}"]

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geosem.analysis.study_config import RANSAC_MODES, StudyConfig
+from geosem.analysis.study_config import RANSAC_MODES, StudyConfig, diagnose_dir, eval_dir
 
 POSE_KEYS = (
     "loc_mean_m",
@@ -52,8 +52,6 @@ def mean_std(values: list[float]) -> dict:
 
 def run_results(study: StudyConfig, run) -> dict:
     """Figures of one run: ``{'eval': {ckpt: {mode: metrics}}, 'diagnose': {ckpt: summary}, 'stages'}``."""
-    from geosem.analysis.study import diagnose_dir, eval_dir
-
     out: dict = {
         "variant": run.variant.name,
         "seed": run.seed,
@@ -130,8 +128,6 @@ def bootstrap_pair(study: StudyConfig, runs, a: str, b: str) -> dict:
     """``{ckpt: {<source>/<metric>: paired difference a - b}}``, seeds pooled (each seed of ``a``
     paired with ``b``'s run of the same seed, a draw keeping all seeds of a sample together)."""
     from geosem.analysis.bootstrap import paired_bootstrap
-    from geosem.analysis.study import diagnose_dir, eval_dir
-
     runs_a = [r for r in runs if r.variant.name == a]
     runs_b = [r for r in runs if r.variant.name == b]
     bs = study.bootstrap
@@ -178,8 +174,6 @@ def bootstrap_contrasts(study: StudyConfig, runs) -> dict:
 
 def _pooled_errors(study: StudyConfig, runs, kind: str, mode: str) -> dict:
     from geosem.analysis.compare import folder_metrics
-    from geosem.analysis.study import eval_dir
-
     out: dict = {"loc_m": {}, "ori_deg": {}}
     for v in study.variants:
         mine = [folder_metrics(eval_dir(study, r, kind) / mode) for r in runs if r.variant.name == v.name]

@@ -29,6 +29,7 @@ from __future__ import annotations
 import torch
 
 from geosem.geometry import SE2, BEVGrid, SatelliteCanvas
+from geosem.losses.config import VCE_FRAMES  # the names live in the typed config
 from geosem.losses.reduce import pooled_ratio
 from geosem.matching import NEG
 
@@ -37,9 +38,6 @@ def virtual_points(k: int = 10, extent_m: float = 2.5, device=None) -> torch.Ten
     """``[k * k, 2]`` points on a regular grid over ``[-extent, extent]^2`` (m, the frame is the caller's)."""
     a = torch.linspace(-extent_m, extent_m, k, device=device)
     return torch.stack(torch.meshgrid(a, a, indexing="ij"), dim=-1).reshape(-1, 2)
-
-
-VCE_FRAMES = ("tile_centre", "camera")
 
 
 def vce_per_sample(T_hat: SE2, T_gt: SE2, k: int = 10, extent_m: float = 2.5,

@@ -3,10 +3,18 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
+
+VCE_FRAMES = ("tile_centre", "camera")  # loss.vce_frame (geosem.losses.base)
+DEPTH_TARGETS = ("histogram", "minpool_hat")  # loss.depth_target (functions: geosem.losses.geometry)
+HEIGHT_TARGETS = ("paper", "camera_anchored")  # loss.height_target (geosem.losses.geometry)
 
 
 @dataclass
 class LossConfig:
+    # valid values of the enumerated keys, checked when a config is loaded (geosem.config)
+    CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {
+        "vce_frame": VCE_FRAMES, "depth_target": DEPTH_TARGETS, "height_target": HEIGHT_TARGETS}
     beta: float = 100.0  # InfoNCE weight: 100 unknown orientation, 1 known
     geometry: bool = True  # add L_geom (radial + height supervision)
     semantic: bool = True  # add L_semantic (shared head CE + JS)

@@ -252,9 +252,6 @@ def height_target_camera(
     return gaussian_bins(index, grid.n_z, sigma_bins)
 
 
-HEIGHT_TARGETS = ("paper", "camera_anchored")
-
-
 def height_loss(
     weights: torch.Tensor, height: torch.Tensor, valid_grd: torch.Tensor, T_gt: SE2,
     grid: BEVGrid, canvas: SatelliteCanvas, n_sat: int, sigma_bins: float = 0.75, eps: float = 1e-8,

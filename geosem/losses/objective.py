@@ -21,8 +21,8 @@ import torch
 from geosem.geometry import SE2
 from geosem.losses.base import infonce_loss, vce_loss
 from geosem.losses.bev_targets import lift_grd_to_bev, sat_to_grid, warp_grd_to_sat
+from geosem.losses.config import HEIGHT_TARGETS
 from geosem.losses.geometry import (
-    HEIGHT_TARGETS,
     ground_depth_losses,
     height_loss,
     height_target_camera,

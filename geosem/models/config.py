@@ -9,6 +9,8 @@ from typing import Any, ClassVar
 # ignore it when a finished run or a checkpoint's config is compared with today's (a changed
 # default of DenseFlow's settings does not invalidate an FG^2 run)
 BACKEND_SECTIONS = {"denseflow": "denseflow", "viewbridge": "viewbridge"}
+# model.proj_norm / model.denseflow.norm: BatchNorm statistics (classes: geosem.models.batchnorm.PROJ_NORMS)
+PROJ_NORMS = ("global_batch", "per_process")
 
 
 def foreign_backend_key(key: str, backend: str) -> bool:
@@ -43,6 +45,9 @@ class GridConfig:
 
 @dataclass
 class ModelConfig:
+    # valid values of the enumerated keys, checked when a config is loaded (geosem.config); the
+    # registered components (backend, lifting, ...) are checked through geosem.models.registry
+    CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {"proj_norm": PROJ_NORMS}
     backend: str = "fg2"  # registered back end
     lifting: str = "sample"  # sample (single sampling + height mode + planar blocks: GS-FG2, Sem, Geo)
     # | fg2_cross_attention (FG2's learned BEV queries + deformable attention blocks: FG2-dagger)
@@ -97,7 +102,8 @@ class DenseFlowConfig:
     """``model.backend: denseflow`` (DenseFlow, Song et al. NeurIPS 2023; docs/model.md). Defaults:
     DenseFlow's VIGOR code (zexianghui/DenseFlow_localization, checked in docs/model.md)."""
 
-    CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {"gru": ("sep", "conv"), "pose_loss": ("l1", "vce")}
+    CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {"gru": ("sep", "conv"), "pose_loss": ("l1", "vce"),
+                                                     "norm": PROJ_NORMS}
     widths: list[int] = field(default_factory=lambda: [64, 64, 128, 256])  # ResNet18 stem, layer1-3
     layer3_stride: int = 1  # DenseFlow: a stride-1 layer3 (features at stride 8); 2 = torchvision's
     norm: str = "global_batch"  # the ResNets' BatchNorm: global_batch (statistics over all processes,

@@ -16,7 +16,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from geosem.models.encoders import Encoder
+from geosem.models.encoder_base import Encoder
 from geosem.models.registry import ENCODERS
 
 _EXTRA = "encoder 'dinov2' needs transformers: pip install 'geosem[models]'"

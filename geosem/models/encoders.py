@@ -11,72 +11,14 @@ region and casts its outputs to float32 afterwards.
 
 from __future__ import annotations
 
-import contextlib
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from geosem.models.encoder_base import IMAGENET_MEAN, IMAGENET_STD, Encoder  # noqa: F401  (re-exported)
 from geosem.models.registry import ENCODERS
-
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
-
-
-class Encoder(nn.Module):
-    """Base class: input checks, stride fitting, normalisation, freezing."""
-
-    stride: int = 1
-    out_channels: int = 0
-    radial_channels: list[int]
-
-    def __init__(self, cfg: Any) -> None:
-        super().__init__()
-        self.imagenet_norm = bool(cfg.imagenet_norm)
-        self.trainable = bool(cfg.trainable)
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
-
-    def finish(self, cfg: Any) -> None:
-        """Check the configured channels and freeze unless trainable (call at the end of __init__)."""
-        if int(cfg.channels) != self.out_channels:
-            raise ValueError(
-                f"model.encoder.channels={cfg.channels} but encoder '{cfg.name}' outputs "
-                f"{self.out_channels} channels; set model.encoder.channels: {self.out_channels}"
-            )
-        if not self.trainable:
-            for p in self.parameters():
-                p.requires_grad_(False)
-            self.eval()
-
-    def train(self, mode: bool = True) -> Encoder:
-        return super().train(mode and self.trainable)
-
-    def reference(self) -> dict[str, str]:
-        """What a checkpoint records instead of frozen weights."""
-        return {"name": type(self).__name__}
-
-    def forward(self, images: torch.Tensor, with_radial: bool = True) -> dict[str, Any]:
-        if images.dim() != 4 or images.shape[1] != 3:
-            raise ValueError(f"encoder input must be [B, 3, H, W] in [0, 1], got {list(images.shape)}")
-        x = self._fit_stride(images)
-        if self.imagenet_norm:
-            x = (x - self.mean.to(x)) / self.std.to(x)
-        grad = contextlib.nullcontext() if self.trainable else torch.no_grad()
-        with grad:
-            return self.features(x, with_radial)
-
-    def _fit_stride(self, x: torch.Tensor) -> torch.Tensor:
-        s = self.stride
-        h, w = x.shape[-2:]
-        if h % s == 0 and w % s == 0:
-            return x
-        size = (max(s, round(h / s) * s), max(s, round(w / s) * s))
-        return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
-
-    def features(self, x: torch.Tensor, with_radial: bool) -> dict[str, Any]:
-        raise NotImplementedError
 
 
 def _seeded_init(module: nn.Module, seed: int) -> None:

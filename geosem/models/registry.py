@@ -1,4 +1,10 @@
-"""Registries of model components; an unknown name fails with the list of valid choices."""
+"""Registries of model components; an unknown name fails with the list of valid choices.
+
+Back ends, liftings, encoders, height modes and projectors register here (``@BACKENDS.register``)
+when their modules are imported. This module imports none of them: the builder
+(:mod:`geosem.models.build`) imports every registering module and builds a model; the typed
+config imports neither.
+"""
 
 from __future__ import annotations
 
@@ -40,24 +46,3 @@ HEIGHT_MODES = Registry("height mode")  # name -> HeightAggregator subclass
 BACKENDS = Registry("model backend")  # name -> model class, built as cls(cfg_model, cfg)
 LIFTINGS = Registry("lifting")  # name -> ground lifting class, built as cls(cfg_model, channels, grid)
 PROJECTORS = Registry("projector")  # name -> builder(cfg_model, view, in_channels) of a descriptor projection
-
-
-def register_all() -> None:
-    """Import every module that registers components (transformers stays lazily imported)."""
-    import geosem.models.cross_attention  # noqa: F401
-    import geosem.models.denseflow  # noqa: F401
-    import geosem.models.dinov2  # noqa: F401
-    import geosem.models.encoders  # noqa: F401
-    import geosem.models.fg2  # noqa: F401
-    import geosem.models.heads  # noqa: F401
-    import geosem.models.projectors  # noqa: F401
-    import geosem.models.viewbridge  # noqa: F401
-
-
-def build_model(cfg: Any):
-    """The model named by ``cfg.model.backend`` (``cfg`` is the full config or a ModelConfig)."""
-    register_all()
-
-    cfg_model = cfg.model if hasattr(cfg, "model") else cfg
-    full = cfg if hasattr(cfg, "model") else None
-    return BACKENDS.get(cfg_model.backend, "model.backend")(cfg_model, full)

@@ -43,7 +43,7 @@ def build_model(cfg) -> torch.nn.Module:
         from geosem.train.toy import ToyModel
 
         return ToyModel(cfg)
-    from geosem.models.registry import build_model as real_build
+    from geosem.models.build import build_model as real_build
 
     return real_build(cfg)
 

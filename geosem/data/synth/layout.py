@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from geosem.data.synth.noise import value_noise
 from geosem.data.synth.presets import CityStyle
 
 PAVED, BUILDING, VEGETATION, OTHER = 0, 1, 2, 3
@@ -184,8 +185,6 @@ def _paint_streets(p: Painter, streets_x, streets_y) -> None:
 
 def paint_city(style: CityStyle, frame, rng: np.random.Generator) -> dict:
     """All raster layers of one city (see :class:`geosem.data.synth.world.World`)."""
-    from geosem.data.synth.world import value_noise
-
     p = Painter(frame, style, rng)
     x_lo, y_hi = frame.x_min, frame.y_max
     x_hi, y_lo = x_lo + frame.nx * frame.res, y_hi - frame.ny * frame.res

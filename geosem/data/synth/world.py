@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from geosem.data.synth.layout import paint_city
@@ -66,13 +65,6 @@ class World:
     streets: tuple  # (streets_x, streets_y): lists of (centre line, road width) in metres
     lit: np.ndarray  # float32 [ny, nx, 3] albedo x sun shading x shadows (top surfaces)
     sun: np.ndarray  # float64 [3] unit vector towards the sun (east, north, up)
-
-
-def value_noise(shape: tuple[int, int], cell_px: float, rng: np.random.Generator) -> np.ndarray:
-    """Smooth noise in about [-1, 1] with features of ``cell_px`` raster cells."""
-    gy, gx = max(2, int(shape[0] / cell_px) + 2), max(2, int(shape[1] / cell_px) + 2)
-    coarse = rng.uniform(-1, 1, (gy, gx)).astype(np.float32)
-    return cv2.resize(coarse, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC)
 
 
 def sun_vector(style: CityStyle) -> np.ndarray:
