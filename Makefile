@@ -1,4 +1,8 @@
-# Quickstart targets. `make demo` and `make test` each set up the virtual environment first.
+# Quickstart targets. Every target sets up the virtual environment first. Arguments go in ARGS:
+#   make demo ARGS='--budget-min 60'          make train ARGS='--config tiny train.lr=3e-4'
+#   make eval ARGS='--checkpoint runs/tiny --split test'    make study ARGS='--config study_smoke'
+#   make geosem ARGS='env'   (any subcommand)   make tensorboard [LOGDIR=runs/demo]
+# (or `source .venv/bin/activate` once and type the commands: geosem, tensorboard, launch/launch.sh)
 # torch is installed on its own first, from your pip's index (PyPI's default Linux torch is the
 # CUDA build, a few GB of nvidia-* wheels). For the CPU build:
 #   make demo TORCH_INDEX='--index-url https://download.pytorch.org/whl/cpu'
@@ -8,8 +12,10 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 TORCH ?= torch==2.13.0
 TORCH_INDEX ?=
+ARGS ?=
+LOGDIR ?= runs
 
-.PHONY: setup demo test lint clean
+.PHONY: setup demo train eval study geosem tensorboard test test-fast lint clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -23,7 +29,22 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/geosem demo
+	$(BIN)/geosem demo $(ARGS)
+
+train: $(STAMP)
+	$(BIN)/geosem train $(ARGS)
+
+eval: $(STAMP)
+	$(BIN)/geosem eval $(ARGS)
+
+study: $(STAMP)
+	$(BIN)/geosem study $(ARGS)
+
+geosem: $(STAMP)
+	$(BIN)/geosem $(ARGS)
+
+tensorboard: $(STAMP)
+	$(BIN)/tensorboard --logdir $(LOGDIR) $(ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check geosem devices tests launch
