@@ -34,6 +34,10 @@ PAPER_MODEL = {  # the model settings of configs/vigor_cross_unknown_{gs_fg2,fg2
 }
 
 
+# keys of a timing run: no validation, checkpoints or progress bar; data in the main process
+TIMING = ["train.val_every=-1", "train.ckpt_every=0", "train.progress=false", "data.num_workers=0"]
+
+
 def add_arguments(p) -> None:
     p.add_argument("--cases", default="demo,paper,paper_dagger",
                    help="comma-separated: demo, paper, paper_dagger")
@@ -65,36 +69,45 @@ def case_overrides(case: str) -> tuple[str, list[str]]:
     raise ValueError(f"unknown bench case {case!r}; known: demo, {', '.join(PAPER_MODEL)}")
 
 
-def time_case(case: str, steps: int, device: str = "cpu") -> dict:
+def time_steps(cfg, steps: int, warmup: int = 2, quiet: bool = False) -> dict:
+    """Time ``steps`` training steps of ``cfg`` after ``warmup`` ones, in a temporary run folder
+    that is removed afterwards (also on an error). ``quiet``: only warnings reach the log."""
     from devices import memory_stats, reset_peak_memory
-    from geosem.config import load_config
     from geosem.train.loop import Trainer
     from geosem.train.runlog import setup_text_log
 
+    with tempfile.TemporaryDirectory(prefix="geosem-bench-") as tmp:
+        setup_text_log(None, not quiet, to_file=False)
+        tr = Trainer(cfg, Path(tmp) / "run")
+        try:
+            tr.train_set.set_epoch(0)
+            tr.loader.sampler.set_epoch(0)
+            it = iter(tr.loader)
+            reset_peak_memory(tr.acc.device)
+            data, compute = [], []
+            for k in range(steps + warmup):
+                _, _, _, d, c = tr._step(it)
+                if k >= warmup:
+                    data.append(d)
+                    compute.append(c)
+        finally:
+            tr.tb.close()
+        n = len(data)
+        step = (sum(data) + sum(compute)) / n
+        mem = memory_stats(tr.acc.device)
+        return {"processes": tr.plan.processes, "plan": tr.plan.describe(), "steps": n,
+                "samples_per_s": tr.plan.global_batch / step, "step_s": step, "data_s": sum(data) / n,
+                "compute_s": sum(compute) / n, "peak_mem_mib": mem["peak_bytes"] / 2**20,
+                "mem_source": mem["source"], "device": str(tr.acc.device), "threads": _threads(),
+                "total_steps": tr.total_steps}
+
+
+def time_case(case: str, steps: int, device: str = "cpu") -> dict:
+    from geosem.config import load_config
+
     path, over = case_overrides(case)
-    over = over + ["train.val_every=-1", "train.ckpt_every=0", "train.progress=false", f"run.device={device}",
-                   f"train.max_steps={steps + 2}", "data.num_workers=0"]
-    cfg = load_config(path, over)
-    run_dir = Path(tempfile.mkdtemp(prefix=f"geosem-bench-{case}-"))
-    setup_text_log(run_dir, True)
-    tr = Trainer(cfg, run_dir)
-    tr.train_set.set_epoch(0)
-    tr.loader.sampler.set_epoch(0)
-    it = iter(tr.loader)
-    reset_peak_memory(tr.acc.device)
-    data, compute = [], []
-    for k in range(steps + 2):
-        _, _, _, d, c = tr._step(it)
-        if k >= 2:
-            data.append(d)
-            compute.append(c)
-    n = len(data)
-    step = (sum(data) + sum(compute)) / n
-    mem = memory_stats(tr.acc.device)
-    return {"case": case, "processes": tr.plan.processes, "plan": tr.plan.describe(), "steps": n,
-            "samples_per_s": tr.plan.global_batch / step, "step_s": step, "data_s": sum(data) / n,
-            "compute_s": sum(compute) / n, "peak_mem_mib": mem["peak_bytes"] / 2**20,
-            "mem_source": mem["source"], "device": str(tr.acc.device), "threads": _threads()}
+    over = over + TIMING + [f"run.device={device}", f"train.max_steps={steps + 2}"]
+    return {"case": case, **time_steps(load_config(path, over), steps)}
 
 
 def _threads() -> int:
@@ -104,16 +117,17 @@ def _threads() -> int:
 
 
 def two_process(case: str, steps: int) -> dict | None:
-    out = Path(tempfile.mkdtemp(prefix="geosem-bench-2p-")) / "w.json"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
-           "-m", "geosem", "bench", "--worker", f"{case}:{steps}:{out}"]
-    threads = str(max(1, (os.cpu_count() or 2) // 2))
-    env = {**os.environ, "ACCELERATE_USE_CPU": "1", "OMP_NUM_THREADS": threads}
-    res = subprocess.run(cmd, env=env, capture_output=True, text=True)
-    if res.returncode != 0 or not out.is_file():
-        print(res.stderr[-2000:], file=sys.stderr)
-        return None
-    return json.loads(out.read_text())
+    with tempfile.TemporaryDirectory(prefix="geosem-bench-2p-") as tmp:  # removed afterwards
+        out = Path(tmp) / "w.json"
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
+               "29517", "-m", "geosem", "bench", "--worker", f"{case}:{steps}:{out}"]
+        threads = str(max(1, (os.cpu_count() or 2) // 2))
+        env = {**os.environ, "ACCELERATE_USE_CPU": "1", "OMP_NUM_THREADS": threads}
+        res = subprocess.run(cmd, env=env, capture_output=True, text=True)
+        if res.returncode != 0 or not out.is_file():
+            print(res.stderr[-2000:], file=sys.stderr)
+            return None
+        return json.loads(out.read_text())
 
 
 def run(args) -> int:
