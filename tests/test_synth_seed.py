@@ -17,7 +17,8 @@ def _cfg(root, *extra):
 def test_the_world_seed_does_not_follow_the_run_seed(tmp_path, monkeypatch):
     calls = []
     monkeypatch.setattr("geosem.data.synth.generate", lambda preset, out, seed: calls.append((preset, seed)))
-    cli_train.ensure_synthetic(_cfg(tmp_path / "synth" / "VIGOR", "run.seed=7"))
+    monkeypatch.chdir(tmp_path)  # generated on first use only under ./data_cache/
+    cli_train.ensure_synthetic(_cfg(tmp_path / "data_cache" / "synth" / "VIGOR", "run.seed=7"))
     assert calls == [("tiny", 0)]
 
 

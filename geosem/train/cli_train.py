@@ -113,8 +113,32 @@ def _check_resumed_config(ckpt: Path, cfg, extend: bool) -> list[str]:
     return check_resume_config(saved, cfg, ckpt, extend=extend)
 
 
+DEFAULT_CACHE = "data_cache"  # the only folder (under the working directory) a run generates data into
+
+
+def under_default_cache(root: str | Path) -> bool:
+    """Whether ``root`` lies inside ``./data_cache/`` (symbolic links are not followed)."""
+    import os
+
+    cache = os.path.abspath(DEFAULT_CACHE)
+    return os.path.abspath(root).startswith(cache + os.sep)
+
+
+def check_data_root(cfg) -> None:
+    """Pre-flight, before anything is written: a ``data.root`` that does not exist is an error
+    naming the key, unless it is a synthetic preset's place under the default cache (which
+    :func:`ensure_synthetic` then generates). A typo'd path never becomes a generated data set."""
+    preset, root = cfg.data.synth_preset, Path(cfg.data.root)
+    if cfg.data.dataset == "toy" or root.exists() or (preset and under_default_cache(root)):
+        return
+    hint = (f"; the synthetic '{preset}' set is generated on first use only under ./{DEFAULT_CACHE}/ "
+            f"(run geosem synth --preset {preset} --out {root.parent} to make it there)" if preset else "")
+    raise FileNotFoundError(f"data.root={cfg.data.root}: no such folder{hint}")
+
+
 def ensure_synthetic(cfg) -> None:
-    """Generate ``data.synth_preset`` under the dataset root's parent when the root is absent."""
+    """Generate ``data.synth_preset`` under the dataset root's parent when the root is absent and
+    lies under the default cache (:func:`check_data_root` refuses any other missing root)."""
     preset, root = cfg.data.synth_preset, Path(cfg.data.root)
     if not preset or cfg.data.dataset == "toy":
         return
@@ -122,6 +146,7 @@ def ensure_synthetic(cfg) -> None:
         _check_synth_seed(cfg, root)
         _ensure_teacher_like(cfg)
         return
+    check_data_root(cfg)
     from devices import dist_env
 
     if not dist_env().is_main:
@@ -173,6 +198,7 @@ def train_main(cfg, run_dir: Path, resume: str | None, stop_at_step: int = 0, ex
     from geosem.train.runlock import RunLock
 
     resolve_device(str(cfg.run.device))  # fail fast (DeviceUnavailable) before the lock and the data
+    check_data_root(cfg)  # a missing data.root stops the run before anything is written
     run_dir = Path(run_dir)
     lock = None
     if dist_env().is_main:
