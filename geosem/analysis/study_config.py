@@ -1,4 +1,4 @@
-"""The study file (``geosem/configs/study_*.yaml``): variants x seeds on one data preset.
+"""The study file (``configs/studies/study_*.yaml``): variants x seeds on one data preset.
 
 A variant is a training config plus ``key=value`` overrides, so any option can be listed. Every
 run of the study is ``<variant config> <- overrides <- preset/max_steps keys <- variant overrides
@@ -195,6 +195,30 @@ def variant_config_path(study: StudyConfig, v: VariantSpec) -> Path:
 
     beside = Path(study.source).parent / v.config
     return beside if beside.is_file() else resolve_config_path(v.config)
+
+
+@dataclass
+class Run:
+    """One (variant, seed) of a study: its run folder and resolved training config."""
+
+    variant: VariantSpec
+    seed: int
+    dir: Path
+    cfg: object  # the resolved training config
+
+    @property
+    def key(self) -> str:
+        return f"{self.variant.name}/seed{self.seed}"
+
+
+def eval_dir(study: StudyConfig, run: Run, kind: str) -> Path:
+    """Where the study's evaluation of ``run``'s ``kind`` (last / best) checkpoint goes."""
+    return run.dir / f"eval_{kind}_{study.eval.split}"
+
+
+def diagnose_dir(study: StudyConfig, run: Run, kind: str) -> Path:
+    """Where the study's diagnosis of ``run``'s ``kind`` checkpoint goes."""
+    return run.dir / f"diagnose_{kind}_{study.diagnose.split}"
 
 
 def run_overrides(study: StudyConfig, v: VariantSpec, seed: int) -> list[str]:
