@@ -12,7 +12,7 @@ import torch
 from geosem.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
-SYNTH = ROOT / "data_cache" / "synth_tiny"
+SYNTH = Path("data_cache") / "synth_tiny"  # under the working directory tests/conftest.py gives
 KITTI = ["data.dataset=kitti", f"data.root={SYNTH / 'KITTI'}", "data.grd_size=[48,160]"]
 
 

@@ -105,7 +105,7 @@ def test_sigkill_at_random_moments_then_resume_auto_is_exact(tmp_path, reference
     for attempt in range(12):
         before = _starts(log)
         with open(tmp_path / f"out_{attempt}.txt", "w") as out:
-            proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT)
+            proc = subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT)
             if kills < 3 and _started(log, before, proc):
                 time.sleep(rng.uniform(0.0, 1.5))
                 if proc.poll() is None:

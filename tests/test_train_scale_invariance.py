@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 STEPS, LR = 4, 1.0e-4
 ARGS = [f"train.max_steps={STEPS}", "train.val_every=-1", "train.image_every=0", "train.ckpt_every=0",
         "train.log_every=1", "run.deterministic=true", f"train.lr={LR}",
-        f"data.root={ROOT / 'data_cache' / 'synth_tiny' / 'VIGOR'}"]
+        "data.root=data_cache/synth_tiny/VIGOR"]  # under the test's working directory (tests/conftest.py)
 FG2 = ["model.projector=fg2", "model.proj_dims=[16]", "model.proj_attn_layers=1", "model.proj_attn_heads=2",
        "model.proj_norm=global_batch"]  # FG^2's projector (BatchNorm) at tiny widths
 DENSEFLOW = ["model.backend=denseflow", *(f"model.denseflow.{k}" for k in (
@@ -53,7 +53,7 @@ def _train(run_dir: Path, *extra: str, processes: int = 1) -> Path:
     else:
         cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(processes),
                "--master_addr", "127.0.0.1", "--master_port", str(_free_port()), *train]
-    res = subprocess.run(cmd, env=ENV, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    res = subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     return run_dir
 
