@@ -72,14 +72,23 @@ def study_names() -> list[str]:
     return sorted(p.stem for p in STUDY_DIR.glob("*.yaml"))
 
 
-def resolve_config_path(spec: str | Path) -> Path:
+KINDS = ("train", "study")  # what a --config names: a training config or a study file
+
+
+def training_config_names() -> list[str]:
+    """The shipped training configs a user picks from (``*_base`` files only extend others)."""
+    return [n for n in config_names() if not n.endswith("_base")]
+
+
+def resolve_config_path(spec: str | Path, kind: str = "train") -> Path:
     """The YAML file ``spec`` names.
 
     In order: an existing file; a shipped config's or study file's name (``tiny``,
     ``tiny.yaml``, ``study_smoke``); a missing ``configs/<name>.yaml`` /
     ``configs/studies/<name>.yaml`` relative to the working directory or the source checkout
     (also the former ``geosem/configs/<name>.yaml``) -> the shipped file of that name. Anything
-    else is a ConfigError listing the shipped names.
+    else is a ConfigError with the closest names ("did you mean") and the shipped names of
+    ``kind`` (``train``: training configs; ``study``: study files).
     """
     path = Path(spec)
     if path.is_file():
@@ -94,9 +103,36 @@ def resolve_config_path(spec: str | Path) -> Path:
         for shipped in (CONFIG_DIR / name, STUDY_DIR / name):
             if shipped.is_file():
                 return shipped
-    raise ConfigError(f"config {str(spec)!r} not found: neither a file nor a shipped config; shipped "
-                      f"configs ({CONFIG_DIR}): {', '.join(config_names())}; study files ({STUDY_DIR}): "
-                      f"{', '.join(study_names())}")
+    raise ConfigError(_not_found(str(spec), Path(name).stem, kind))
+
+
+def _not_found(spec: str, stem: str, kind: str) -> str:
+    import difflib
+
+    names, folder, what = ((study_names(), STUDY_DIR, "study file") if kind == "study"
+                           else (training_config_names(), CONFIG_DIR, "training config"))
+    close = difflib.get_close_matches(stem, names, n=3, cutoff=0.6)
+    other = "training config" if kind == "study" else "study file"
+    near_other = difflib.get_close_matches(stem, study_names() if kind != "study" else config_names(),
+                                           n=1, cutoff=0.8)
+    hint = f" Did you mean {' or '.join(close)}?" if close else ""
+    if not close and near_other:
+        hint = (f" {near_other[0]} is a {other}: "
+                f"geosem {'study' if kind != 'study' else 'train'} --config {near_other[0]}.")
+    return (f"config {spec!r} not found: neither a file nor a shipped {what}.{hint} "
+            f"Shipped {what}s ({folder}): {', '.join(names)}")
+
+
+def check_kind(node: Any, path: Path, kind: str) -> None:
+    """A ConfigError when a study file is given where a training config is expected, or back."""
+    is_study = isinstance(node, DictConfig) and "variants" in node
+    stem = path.stem
+    if kind == "train" and is_study:
+        raise ConfigError(f"{path} is a study file (variants x seeds), not a training config: "
+                          f"run it with geosem study --config {stem}")
+    if kind == "study" and isinstance(node, DictConfig) and not is_study:
+        raise ConfigError(f"{path} is a training config, not a study file (it has no 'variants'): "
+                          f"train it with geosem train --config {stem}, or list it as a study's variant")
 
 
 def _valid_keys(node: Any, dotted: str) -> list[str]:
@@ -132,6 +168,7 @@ def _read_yaml(path: Path, seen: tuple[Path, ...] = ()) -> list[tuple[DictConfig
         raise ConfigError(f"{path}: cannot parse YAML: {e}") from e
     if not isinstance(node, DictConfig):
         raise ConfigError(f"{path}: expected a mapping at the top level")
+    check_kind(node, path, "train")
     chain: list[tuple[DictConfig, str]] = []
     base = node.pop("base", None)
     if base is not None:

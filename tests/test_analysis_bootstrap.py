@@ -92,3 +92,18 @@ def test_compare_cli_refuses_different_sample_sets(tmp_path, capsys):
     assert main(["compare", str(tmp_path / "a"), str(tmp_path / "b")]) == 2
     err = capsys.readouterr().err
     assert "different samples" in err and "'z'" in err and "'w'" in err
+
+
+def test_compare_writes_beside_the_inputs_by_default(tmp_path, capsys):
+    from geosem.cli import main
+
+    ids = [f"City/{i:03d}" for i in range(30)]
+    for name in ("a", "b"):
+        _write_eval(tmp_path / "runs" / name / "eval" / "best_test", ids, np.linspace(0.0, 5.0, 30))
+    a, b = (tmp_path / "runs" / n / "eval" / "best_test" for n in ("a", "b"))
+    before = {p: sorted(x.name for x in p.iterdir()) for p in (a, b)}
+    assert main(["compare", str(a), str(b), "--resamples", "2000"]) == 0
+    assert {p: sorted(x.name for x in p.iterdir()) for p in (a, b)} == before  # nothing inside the inputs
+    (out,) = [p for p in a.parent.iterdir() if p.name.startswith("compare_")]
+    assert out.name == "compare_best_test_vs_b_eval_best_test" and (out / "compare.json").is_file()
+    assert str(out / "compare.md") in capsys.readouterr().out

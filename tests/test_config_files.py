@@ -51,9 +51,37 @@ def test_an_existing_file_wins_over_a_shipped_name(tmp_path, monkeypatch):
     assert load_config("tiny.yaml").run.name == "mine"
 
 
-def test_unknown_config_lists_the_shipped_names():
-    with pytest.raises(ConfigError, match="shipped configs .*tiny"):
+def test_unknown_config_lists_the_shipped_training_configs_only():
+    with pytest.raises(ConfigError, match="Shipped training configs .*tiny") as e:
         resolve_config_path("no_such_config")
+    assert "study_smoke" not in str(e.value) and "_base" not in str(e.value)
+    assert "did you mean" not in str(e.value).lower()
+
+
+def test_unknown_config_says_did_you_mean():
+    with pytest.raises(ConfigError, match="Did you mean tiny\\?"):
+        load_config("tinyy")
+    with pytest.raises(ConfigError, match="study_smoke is a study file: geosem study --config study_smoke"):
+        load_config("study_smok")
+    with pytest.raises(ConfigError, match="Did you mean study_smoke.*Shipped study files .*ablation") as e:
+        resolve_config_path("study_smok", kind="study")
+    assert "tiny" not in str(e.value)
+
+
+def test_a_study_file_given_to_train_is_named_as_such(tmp_path):
+    with pytest.raises(ConfigError, match="is a study file .*geosem study --config study_smoke"):
+        load_config("study_smoke")
+    mine = tmp_path / "my_study.yaml"
+    mine.write_text("name: x\nvariants: [{name: a, config: tiny}]\n")
+    with pytest.raises(ConfigError, match="my_study.yaml is a study file"):
+        load_config(mine)
+
+
+def test_a_training_config_given_to_study_is_named_as_such():
+    from geosem.analysis.study_config import load_study
+
+    with pytest.raises(ConfigError, match="tiny.yaml is a training config, not a study file"):
+        load_study("tiny")
 
 
 def test_configs_live_at_the_top_level_only():

@@ -44,16 +44,16 @@ def test_resume_equals_uninterrupted(tmp_path):
 
 
 class SignalAt(ToyModel):
-    """Sends SIGTERM to this process during the loss of call ``at``."""
+    """Sends ``signum`` (SIGTERM) to this process during the loss of call ``at``."""
 
-    def __init__(self, at):
+    def __init__(self, at, signum=signal.SIGTERM):
         super().__init__()
-        self.calls, self.at = 0, at
+        self.calls, self.at, self.signum = 0, at, signum
 
     def loss(self, pred, batch):
         self.calls += 1
         if self.calls == self.at:
-            os.kill(os.getpid(), signal.SIGTERM)
+            os.kill(os.getpid(), self.signum)
         return super().loss(pred, batch)
 
 
@@ -67,6 +67,16 @@ def test_sigterm_saves_and_resume_is_exact(tmp_path):
     assert rest.state.global_step == 6
     for k, v in params(full).items():
         assert torch.equal(v, params(rest)[k]), k
+
+
+@pytest.mark.skipif(not hasattr(signal, "SIGHUP"), reason="no SIGHUP on this platform")
+def test_sighup_saves_like_sigterm(tmp_path):
+    """Closing the terminal (SIGHUP) saves a checkpoint and stops, as SIGTERM does (exit 129)."""
+    torch.manual_seed(0)
+    tr, code = _run(tmp_path / "hup", model=SignalAt(2, signal.SIGHUP))
+    assert code == 129 and tr.state.global_step == 2
+    assert signal.getsignal(signal.SIGHUP) is signal.SIG_DFL
+    assert latest_checkpoint(tmp_path / "hup").name == "step_00000002"
 
 
 class NaNAt(ToyModel):

@@ -2,8 +2,8 @@
 
 ``DIR_*`` are folders of ``geosem eval`` (or one of its mode folders) or of ``geosem diagnose``,
 evaluated on the same samples (matched on sample id; different sample sets are refused). Prints
-a markdown table and writes ``compare.json`` / ``compare.md`` into ``--out`` (default
-``<DIR_A>/compare_vs_<name of DIR_B>``).
+a markdown table and writes ``compare.json`` / ``compare.md`` into ``--out`` (default beside the
+inputs, never inside them: ``<parent of DIR_A>/compare_<DIR_A name>_vs_<DIR_B label>``).
 """
 
 from __future__ import annotations
@@ -22,13 +22,20 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the resampling")
     p.add_argument("--metric", action="append", default=None,
                    help="only this metric (<source>/<metric>, e.g. ransac/loc_m); repeatable")
-    p.add_argument("--out", default=None, help="output folder (default <DIR_A>/compare_vs_<DIR_B name>)")
+    p.add_argument("--out", default=None,
+                   help="output folder (default beside DIR_A: <its parent>/compare_<DIR_A name>_vs_<DIR_B>)")
 
 
 def slug(path: Path, parts: int = 3) -> str:
     """A file-name-safe label of the last ``parts`` components of ``path``."""
     tail = "_".join(Path(path).resolve().parts[-parts:])
     return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in tail)
+
+
+def default_out(a: Path, b: Path) -> Path:
+    """Beside the inputs, not inside either: ``<parent of A>/compare_<A name>_vs_<B label>``."""
+    a = Path(a).resolve()
+    return a.parent / f"compare_{slug(a, 1)}_vs_{slug(b)}"
 
 
 def run(args) -> int:
@@ -40,7 +47,7 @@ def run(args) -> int:
     except (ValueError, FileNotFoundError) as e:
         print(f"geosem compare: error: {e}", file=sys.stderr)
         return 2
-    out = Path(args.out) if args.out else a / f"compare_vs_{slug(b)}"
+    out = Path(args.out) if args.out else default_out(a, b)
     out.mkdir(parents=True, exist_ok=True)
     table = markdown(res)
     meta = {"a": str(a), "b": str(b), "difference": "A - B", "resamples": args.resamples, "seed": args.seed}

@@ -168,13 +168,14 @@ def load_study(path: str | Path, overrides: list[str] | None = None) -> StudyCon
     ``key=value`` overrides of its own keys (``max_steps=2``, ``seeds=[0]``, ``diagnose.viz=0``)."""
     from omegaconf import OmegaConf
 
-    from geosem.config import resolve_config_path
+    from geosem.config import check_kind, resolve_config_path
 
-    p = resolve_config_path(path)
+    p = resolve_config_path(path, kind="study")
     try:
         node = OmegaConf.load(p)
     except Exception as e:
         raise ConfigError(f"{p}: cannot parse YAML: {e}") from e
+    check_kind(node, p, "study")
     for item in overrides or []:
         if "=" not in item:
             raise ConfigError(f"study override '{item}': expected key=value")

@@ -111,11 +111,12 @@ def draw_seeds(seed: int, step: int, index: torch.Tensor) -> torch.Tensor:
 
 
 def worker_init(worker_id: int) -> None:
-    """DataLoader workers ignore SIGINT / SIGTERM (the main process saves and stops them)."""
+    """DataLoader workers ignore SIGINT / SIGTERM / SIGHUP (the main process saves and stops them)."""
     import signal
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    for name in ("SIGINT", "SIGTERM", "SIGHUP"):  # geosem.train.loop.STOP_CODES
+        if hasattr(signal, name):
+            signal.signal(getattr(signal, name), signal.SIG_IGN)
     from geosem.data.io import worker_init as data_worker_init
 
     data_worker_init(worker_id)

@@ -1,7 +1,7 @@
 """The epoch loop around :class:`geosem.train.loop.Trainer`: progress, logs, stops and exits.
 
 ``fit`` returns the process exit status: 0 when the run reached its last step (or
-``stop_at_step``), 130 / 143 after SIGINT / SIGTERM (a checkpoint was saved first). A run that
+``stop_at_step``), 130 / 143 / 129 after SIGINT / SIGTERM / SIGHUP (a checkpoint was saved first). A run that
 hits ``train.max_bad_steps`` or any other error logs where it stopped and raises.
 """
 

@@ -22,7 +22,9 @@ from geosem.train.evaluate import VizCollector, predict_modes, to_device
 from geosem.train.runlog import LOG, TBLogger
 from geosem.train.state import RunState, check_resume_config, config_yaml
 
-STOP_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
+# signals that save a checkpoint and stop (exit 128 + signal); SIGHUP: the terminal closed
+STOP_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143,
+              **({signal.SIGHUP: 129} if hasattr(signal, "SIGHUP") else {})}
 
 
 class BadStepLimit(RuntimeError):
