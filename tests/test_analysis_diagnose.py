@@ -142,7 +142,7 @@ def test_cli_summary_recomputes_from_the_csv(tiny_ckpt, tmp_path, capsys):
     assert saved["valid_cell_ratio"] == pytest.approx(n_used / sum(r["n_cells"] for r in rows))
     for k, v in summarize(rows, cells).items():
         assert saved[k] == pytest.approx(v, nan_ok=True), k
-    assert len(list((out / "viz").glob("*.png"))) == 1
+    assert len(list((out / "samples").glob("*.png"))) == 1
     from geosem.analysis.compare import compare_folders
 
     same = compare_folders(out, out)["diagnose/corr_err_m"]

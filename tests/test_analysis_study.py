@@ -66,9 +66,9 @@ def test_smoke_study_end_to_end_resume_and_changed_definition(tmp_path, monkeypa
     for stage in ("eval_last", "eval_best", "diagnose_best"):
         del state["stages"][stage]
     (run / "study_run.json").write_text(json.dumps(state))
-    shutil.rmtree(run / "eval_last_test")
+    shutil.rmtree(run / "eval" / "last_test_same")
     assert main(args) == 0
-    assert (run / "eval_last_test" / "metrics.json").is_file()
+    assert (run / "eval" / "last_test_same" / "metrics.json").is_file()
     assert json.loads((out / "study.json").read_text())["variants"] == data["variants"]
     capsys.readouterr()
 

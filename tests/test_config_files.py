@@ -135,3 +135,13 @@ def test_non_editable_install_trains_tiny_from_another_directory(tmp_path):
                            check=True)
     paths = probe.stdout.split()  # the package, the demo's, the bench's and a study file: all in the install
     assert len(paths) == 4 and all(p.startswith(str(target)) for p in paths), paths
+
+
+def test_split_label_is_the_split_as_evaluated():
+    from geosem.data.build import split_label
+
+    assert split_label(load_config("tiny").data, "test") == "test_same"
+    assert split_label(load_config("tiny", ["data.area=cross"]).data, "test") == "test_cross"
+    assert split_label(load_config("tiny", ["data.dataset=kitti"]).data, "test") == "test1"
+    assert split_label(load_config("tiny", ["data.dataset=kitti", "data.area=cross"]).data, "test") == "test2"
+    assert split_label(load_config("tiny").data, "val") == "val"

@@ -65,7 +65,7 @@ def test_diagnose_runs_on_the_viewbridge_back_end(viewbridge_ckpt, tmp_path, cap
     assert len(rows) == 4 and all(r["n_used"] > 0 for r in rows)
     saved = json.loads((out / "summary.json").read_text())
     assert saved["mean_col_mass"] == pytest.approx(1.0, abs=1e-4)  # sum_k v = 1 (the gate: visibility)
-    assert len(list((out / "viz").glob("*.png"))) == 1
+    assert len(list((out / "samples").glob("*.png"))) == 1
 
 
 def test_eval_both_ransac_modes_on_the_viewbridge_back_end(viewbridge_ckpt, tmp_path, one_thread):

@@ -6,7 +6,8 @@ checkpoint), as ``geosem eval``. Writes into ``--out`` (default
 sample, keyed by ``sample_id``; :data:`geosem.analysis.diagnose.CSV_COLUMNS`), ``cells.npz``
 (the error of every used cell, in CSV row order, for the pooled median), ``summary.json`` /
 ``summary.md`` (cell-pooled figures, :func:`geosem.analysis.diagnose.summarize`) and, with
-``--viz K``, ``viz/<sample>.png`` for the first K samples.
+``--viz K``, ``samples/<index>_<sample id>.png`` for the first K samples (the names of
+``geosem eval --viz``).
 """
 
 from __future__ import annotations
@@ -97,8 +98,8 @@ def _per_batch(cfg, out: Path, viz_k: int):
                 sample.update(sample_id=r["sample_id"], desc_grd=pred["desc_grd"][i],
                               desc_sat=pred["desc_sat"][i],
                               mass=pred["weights"][i].float().sum(-1).cpu() if "weights" in pred else None)
-                diagnose_figure(out / "viz" / f"{r['_index']:05d}_{_safe_name(r['sample_id'])}.png", sample,
-                                ctx, c, i)
+                name = f"{r['_index']:05d}_{_safe_name(r['sample_id'])}.png"
+                diagnose_figure(out / "samples" / name, sample, ctx, c, i)
         return rows
 
     return per_batch
@@ -159,6 +160,6 @@ def run(args) -> int:
         print(f"geosem diagnose: error: {e}", file=sys.stderr)
         return 2
     print((out / "summary.md").read_text())
-    print(f"wrote {out / 'diagnose.csv'}, {out / 'summary.json'}" + (f" and figures under {out / 'viz'}"
+    print(f"wrote {out / 'diagnose.csv'}, {out / 'summary.json'}" + (f" and figures under {out / 'samples'}"
                                                                     if args.viz else ""))
     return 0

@@ -4,8 +4,8 @@ Layout under the study folder::
 
     runs/<variant>/seed<s>/            the training run (checkpoints/, tb/, config.yaml, ...)
         study_run.json                 definition hash + finished stages (train, eval_<ckpt>, diagnose_<ckpt>)
-        eval_<ckpt>_<split>/           geosem eval output (last and best checkpoint)
-        diagnose_<ckpt>_<split>/       geosem diagnose output
+        eval/<ckpt>_<split>/           geosem eval output (last and best; split as evaluated: test_same)
+        diagnose/<ckpt>_<split>/       geosem diagnose output (docs/training.md, "Output names")
     study.json, study.md, fig_*.png    the report (geosem.analysis.study_report)
 
 A finished stage is reused; an unfinished one is (re)done: training continues from its latest

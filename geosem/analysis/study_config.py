@@ -212,14 +212,25 @@ class Run:
         return f"{self.variant.name}/seed{self.seed}"
 
 
+def _output_dir(run: Run, command: str, kind: str, split: str) -> Path:
+    """``<run>/<command>/<kind>_<split as evaluated>/``, the layout of ``geosem eval`` / ``diagnose``
+    (docs/training.md, "Output names"); a study made before that layout keeps its
+    ``<run>/<command>_<kind>_<split>/`` folders."""
+    from geosem.data.build import split_label
+
+    new = run.dir / command / f"{kind}_{split_label(run.cfg.data, split)}"
+    old = run.dir / f"{command}_{kind}_{split}"
+    return old if old.is_dir() and not new.is_dir() else new
+
+
 def eval_dir(study: StudyConfig, run: Run, kind: str) -> Path:
     """Where the study's evaluation of ``run``'s ``kind`` (last / best) checkpoint goes."""
-    return run.dir / f"eval_{kind}_{study.eval.split}"
+    return _output_dir(run, "eval", kind, study.eval.split)
 
 
 def diagnose_dir(study: StudyConfig, run: Run, kind: str) -> Path:
     """Where the study's diagnosis of ``run``'s ``kind`` checkpoint goes."""
-    return run.dir / f"diagnose_{kind}_{study.diagnose.split}"
+    return _output_dir(run, "diagnose", kind, study.diagnose.split)
 
 
 def run_overrides(study: StudyConfig, v: VariantSpec, seed: int) -> list[str]:

@@ -18,6 +18,19 @@ SPLITS = {"vigor": ("train", "val", "test"), "dressd": ("train", "val", "test"),
           "kitti": ("train", "val", "test", "test1", "test2")}
 
 
+def split_label(data_cfg, split: str) -> str:
+    """The split as evaluated, the one name of folders, logs and metrics (docs/training.md,
+    "Output names"): ``test`` is ``test_<data.area>`` for VIGOR / DReSS-D and ``test1`` /
+    ``test2`` (same / cross area) for KITTI; any other split keeps its name."""
+    if split != "test":
+        return split
+    if data_cfg.dataset in ("vigor", "dressd"):
+        return f"test_{data_cfg.area}"
+    if data_cfg.dataset == "kitti":
+        return "test2" if data_cfg.area == "cross" else "test1"
+    return split
+
+
 def dataset_class(name: str):
     if name not in DATASETS:
         raise ValueError(f"unknown dataset '{name}' (data.dataset); known: {', '.join(DATASETS)}")

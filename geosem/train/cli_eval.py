@@ -38,7 +38,8 @@ def add_arguments(p) -> None:
                         "(picks its checkpoints/best, else the latest checkpoint)")
     p.add_argument("--split", default="test",
                    help="the dataset's split: train | val | test (KITTI also test1 = same area, "
-                        "test2 = cross area; its test follows data.area)")
+                        "test2 = cross area; its test follows data.area). Folders and logs name the "
+                        "split as evaluated: test_same / test_cross (VIGOR, DReSS-D), test1 / test2")
     p.add_argument("--ransac", default="both", choices=tuple(MODES))
     p.add_argument("--out", default=None, help="output folder (default <run>/eval/<checkpoint>_<split>)")
     p.add_argument("--viz", type=int, default=0, metavar="N",

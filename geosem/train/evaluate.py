@@ -283,7 +283,7 @@ def recall_thresholds(kitti: bool) -> tuple[tuple[float, ...], tuple[float, ...]
 
 
 def write_figures(out: Path, rows_by_mode: dict, samples: list[dict], kitti: bool) -> list[Path]:
-    """``error_curves.png`` and ``samples/<k>_<id>.png``; returns the written paths."""
+    """``error_curves.png`` and ``samples/<k:05d>_<id>.png`` (as diagnose); returns the written paths."""
     import re
 
     from geosem import viz
@@ -297,7 +297,7 @@ def write_figures(out: Path, rows_by_mode: dict, samples: list[dict], kitti: boo
     written = [viz.save(viz.error_curves_figure(errors, metres, degrees), out / "error_curves.png")]
     for k, s in enumerate(samples):
         safe = re.sub(r"[^A-Za-z0-9._-]+", "_", s["sample_id"])[-60:]
-        written.append(viz.save(viz.sample_figure(s), out / "samples" / f"{k:03d}_{safe}.png"))
+        written.append(viz.save(viz.sample_figure(s), out / "samples" / f"{k:05d}_{safe}.png"))
     return written
 
 
