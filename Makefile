@@ -49,8 +49,13 @@ tensorboard: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check geosem devices tests launch
 
+# the full suite (what CI runs)
 test: $(STAMP) lint
 	$(BIN)/python -m pytest -q tests
+
+# the quick subset: the tests marked slow (end-to-end runs, subprocesses, installs) left out
+test-fast: $(STAMP) lint
+	$(BIN)/python -m pytest -q -m "not slow" tests
 
 # the environment and the regenerable data caches; never runs/ (checkpoints of real trainings)
 clean:

@@ -222,6 +222,7 @@ def train_main(cfg, run_dir: Path, resume: str | None, stop_at_step: int = 0, ex
     resolve_device(str(cfg.run.device))  # fail fast (DeviceUnavailable) before the lock and the data
     check_data_root(cfg)  # a missing data.root stops the run before anything is written
     run_dir = Path(run_dir)
+    fresh, failed_start = not run_dir.exists(), False  # a failed start removes a run dir it made
     lock = None
     if dist_env().is_main:
         try:
@@ -231,15 +232,51 @@ def train_main(cfg, run_dir: Path, resume: str | None, stop_at_step: int = 0, ex
                               f"run dir") from e
     try:
         return _train_locked(cfg, run_dir, resume, stop_at_step, extend, lock)
+    except BaseException as e:
+        failed_start = bool(getattr(e, "failed_start", False))
+        raise
     finally:
         if lock is not None:
             lock.release()
+        if fresh and failed_start and lock is not None:
+            import shutil
+
+            shutil.rmtree(run_dir, ignore_errors=True)
+
+
+def _log_failed_start(e: BaseException) -> None:
+    """The error of a start that failed after it began writing the run's ``train.log`` goes into
+    that log (stderr gets it from the caller); a start refused by its checks wrote nothing and
+    writes nothing."""
+    import logging
+
+    from geosem.train.runlog import LOG
+
+    record = LOG.makeRecord(LOG.name, logging.ERROR, __file__, 0, "failed to start: %s: %s",
+                            (type(e).__name__, e), None)
+    for handler in LOG.handlers:
+        if isinstance(handler, logging.FileHandler):
+            handler.handle(record)
 
 
 def _train_locked(cfg, run_dir: Path, resume, stop_at_step: int, extend: bool, lock) -> int:
+    """Check, write the run's files, build the trainer, train. An error before the first step is
+    a failed start: written into ``train.log`` when the run had begun writing it, and marked
+    (``failed_start``) for :func:`train_main`, which removes a run dir it created."""
+    try:
+        trainer = _start(cfg, run_dir, resume, stop_at_step, extend, lock)
+    except BaseException as e:
+        _log_failed_start(e)
+        e.failed_start = True
+        raise
+    from geosem.train.fit import fit
+
+    return fit(trainer)
+
+
+def _start(cfg, run_dir: Path, resume, stop_at_step: int, extend: bool, lock):
     from devices import dist_env
     from geosem.config import save_resolved
-    from geosem.train.fit import fit
     from geosem.train.loop import Trainer
     from geosem.train.runlock import describe
     from geosem.train.runlog import LOG, setup_text_log, write_environment
@@ -271,7 +308,7 @@ def _train_locked(cfg, run_dir: Path, resume, stop_at_step: int, extend: bool, l
     ensure_encoder(cfg)
     trainer = Trainer(cfg, run_dir, resume=ckpt, stop_at_step=stop_at_step, extend=extend)
     LOG.info("run directory %s (TensorBoard: tensorboard --logdir %s)", run_dir, run_dir / "tb")
-    return fit(trainer)
+    return trainer
 
 
 def run(args) -> int:
