@@ -17,6 +17,7 @@ import pytest
 HERE = Path(__file__).resolve().parent
 
 
+@pytest.mark.slow  # a DeepSpeed ZeRO-2 training in a subprocess
 @pytest.mark.skipif(importlib.util.find_spec("deepspeed") is None,
                     reason="deepspeed is not installed (pip install --no-build-isolation deepspeed)")
 def test_zero2_torch_autocast_keeps_fp32_weights(tmp_path):

@@ -94,6 +94,7 @@ def _starts(log: Path) -> int:
     return log.read_text(errors="replace").count("INFO run directory") if log.is_file() else 0
 
 
+@pytest.mark.slow  # up to 12 training subprocesses, 3 of them killed
 def test_sigkill_at_random_moments_then_resume_auto_is_exact(tmp_path, reference):
     """3 SIGKILLs at random moments of the training (checkpoint saves, validation, image logging
     and loader prefetch included: a checkpoint every 2 steps), each followed by ``--resume auto``."""

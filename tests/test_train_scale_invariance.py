@@ -27,6 +27,7 @@ import torch
 from safetensors.torch import load_file
 
 ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.slow  # 9 training subprocesses, 3 of them torchrun launches of 2 processes
 STEPS, LR = 4, 1.0e-4
 ARGS = [f"train.max_steps={STEPS}", "train.val_every=-1", "train.image_every=0", "train.ckpt_every=0",
         "train.log_every=1", "run.deterministic=true", f"train.lr={LR}",
