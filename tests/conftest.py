@@ -53,7 +53,8 @@ def pytest_sessionfinish(session, exitstatus):
         shown = "\n  ".join(written[:20]) + more
         reporter = session.config.pluginmanager.get_plugin("terminalreporter")
         message = (f"tests wrote {len(written)} file(s) into the repository (tests write only under "
-                   f"pytest's tmp paths; tests/conftest.py):\n  {shown}")
+                   f"pytest's tmp paths; tests/conftest.py; or they were edited while the tests ran):"
+                   f"\n  {shown}")
         if reporter is not None:
             reporter.write_line(message, red=True)
         if session.exitstatus == 0:
