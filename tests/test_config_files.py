@@ -51,9 +51,37 @@ def test_an_existing_file_wins_over_a_shipped_name(tmp_path, monkeypatch):
     assert load_config("tiny.yaml").run.name == "mine"
 
 
-def test_unknown_config_lists_the_shipped_names():
-    with pytest.raises(ConfigError, match="shipped configs .*tiny"):
+def test_unknown_config_lists_the_shipped_training_configs_only():
+    with pytest.raises(ConfigError, match="Shipped training configs .*tiny") as e:
         resolve_config_path("no_such_config")
+    assert "study_smoke" not in str(e.value) and "_base" not in str(e.value)
+    assert "did you mean" not in str(e.value).lower()
+
+
+def test_unknown_config_says_did_you_mean():
+    with pytest.raises(ConfigError, match="Did you mean tiny\\?"):
+        load_config("tinyy")
+    with pytest.raises(ConfigError, match="study_smoke is a study file: geosem study --config study_smoke"):
+        load_config("study_smok")
+    with pytest.raises(ConfigError, match="Did you mean study_smoke.*Shipped study files .*ablation") as e:
+        resolve_config_path("study_smok", kind="study")
+    assert "tiny" not in str(e.value)
+
+
+def test_a_study_file_given_to_train_is_named_as_such(tmp_path):
+    with pytest.raises(ConfigError, match="is a study file .*geosem study --config study_smoke"):
+        load_config("study_smoke")
+    mine = tmp_path / "my_study.yaml"
+    mine.write_text("name: x\nvariants: [{name: a, config: tiny}]\n")
+    with pytest.raises(ConfigError, match="my_study.yaml is a study file"):
+        load_config(mine)
+
+
+def test_a_training_config_given_to_study_is_named_as_such():
+    from geosem.analysis.study_config import load_study
+
+    with pytest.raises(ConfigError, match="tiny.yaml is a training config, not a study file"):
+        load_study("tiny")
 
 
 def test_configs_live_at_the_top_level_only():
@@ -107,3 +135,13 @@ def test_non_editable_install_trains_tiny_from_another_directory(tmp_path):
                            check=True)
     paths = probe.stdout.split()  # the package, the demo's, the bench's and a study file: all in the install
     assert len(paths) == 4 and all(p.startswith(str(target)) for p in paths), paths
+
+
+def test_split_label_is_the_split_as_evaluated():
+    from geosem.data.build import split_label
+
+    assert split_label(load_config("tiny").data, "test") == "test_same"
+    assert split_label(load_config("tiny", ["data.area=cross"]).data, "test") == "test_cross"
+    assert split_label(load_config("tiny", ["data.dataset=kitti"]).data, "test") == "test1"
+    assert split_label(load_config("tiny", ["data.dataset=kitti", "data.area=cross"]).data, "test") == "test2"
+    assert split_label(load_config("tiny").data, "val") == "val"
