@@ -2,6 +2,8 @@
 # evaluate with --ransac off).
 # The GS-FG^2 settings of dressd_same_unknown_gs_fg2.yaml plus ViewBridge's matching back end
 # (docs/model.md, "GS-ViewBridge").
+# ViewBridge's back end (SimRefiner, adaptive dustbin) here is a reconstruction, not ViewBridge's code (it has no
+# public code; docs/model.md "ViewBridge").
 base: dressd_same_unknown_gs_fg2.yaml
 run:
   name: dressd_same_unknown_gs_viewbridge

@@ -3,6 +3,8 @@
 # KITTI keeps the GS-FG^2 KITTI config's beta 1 (orientation known up to +-10 deg): our choice.
 # The GS-FG^2 settings of kitti_pm10_gs_fg2.yaml plus ViewBridge's matching back end
 # (docs/model.md, "GS-ViewBridge").
+# ViewBridge's back end (SimRefiner, adaptive dustbin) here is a reconstruction, not ViewBridge's code (it has no
+# public code; docs/model.md "ViewBridge").
 base: kitti_pm10_gs_fg2.yaml
 run:
   name: kitti_pm10_gs_viewbridge

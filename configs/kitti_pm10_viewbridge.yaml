@@ -1,4 +1,5 @@
-# ViewBridge (arXiv 2508.10716; no public code: our reconstruction, docs/model.md "ViewBridge"),
+# ViewBridge (arXiv 2508.10716) -- a reconstruction, not ViewBridge's code (it has no public code;
+# docs/model.md "ViewBridge"),
 # KITTI-CVL +-10 deg (Table 5; test1 same-area, test2 cross-area, --ransac off; beta as FG2-dagger's KITTI config).
 # FG^2-dagger's training settings of kitti_pm10_fg2_dagger.yaml (frozen DINOv2 ViT-L/14, 41 x 41 x 11 grid,
 # FG2's descriptor projection, 1024 Procrustes pairs, Adam 1e-4, batch 24, BF16 features) with
@@ -17,11 +18,13 @@ model:
     surface_temperature_m: 0.25
   lifting: viewbridge_cross_attention  # learned panorama cross-attention, then the planar context blocks
   height_mode: learned_softmax  # the cross-attention's height softmax v = the Surface Model's height distribution
-  fg2_blocks: 1  # our choice: one deformable cross-attention block (the six planar blocks give the context)
+  fg2_blocks: 6  # FG2's six deformable self- / cross-attention blocks at paper size (then the planar context blocks)
   refiner_hidden: 8
   refiner_scale: 0.1
   dustbin_hidden: 64
-loss:  # ViewBridge: pose (VCE) loss + InfoNCE only, no GeoSem supervision
+loss:  # ViewBridge: pose (VCE) loss + InfoNCE + its height-consistency supervision; no GeoSem terms
+  vertical_height: true  # satellite height targets on the learned height softmax v (the seed paper: ViewBridge
+  # "introduces visible-surface modelling and explicit height consistency constraints"; GeoSem's height loss)
   geometry: false
   semantic: false
   hard_negative: false

@@ -24,7 +24,7 @@ data:
   num_workers: 1
 model:
   backend: fg2
-  encoder: {name: cnn_small, channels: 64, trainable: true, imagenet_norm: true, init_seed: 0}
+  encoder: {name: cnn_small, channels: 64, trainable: true, input_norm: imagenet, init_seed: 0}
   grid: {n: 21, extent: 35.5, n_z: 11, z_min: -10.0, z_max: 10.0}
   radial_bins: 64
   radial_max_m: 35.0

@@ -2,6 +2,8 @@
 # renormalised), the column mass gating the planar blocks and weighting sampling / alignment,
 # the SimRefiner and the adaptive dustbin; geometry + semantic supervision + hard negatives.
 # Shared CPU settings (and their departures from the paper) in synth_fg2_base.yaml.
+# ViewBridge's back end (SimRefiner, adaptive dustbin) here is a reconstruction, not ViewBridge's code (it has no
+# public code; docs/model.md "ViewBridge").
 base: synth_fg2_base.yaml
 run:
   name: synth_gs_viewbridge

@@ -24,7 +24,7 @@ model:
     path: ""  # REQUIRED: local folder with the ViT-L/14 weights (config.json + model.safetensors)
     channels: 1024
     radial_blocks: [11, 23]
-    imagenet_norm: true
+    input_norm: fg2_unit  # FG2's code feeds DINOv2 the [0, 1] image (no Normalize); imagenet = non-paper option
     trainable: false
   grid: {n: 41, extent: 35.5, n_z: 11, z_min: -10.0, z_max: 10.0}
   radial_bins: 64

@@ -5,6 +5,8 @@
 # exists (docs/model.md): FG2's descriptor projector as the satellite/ground projector, the
 # SimRefiner and adaptive dustbin as defined in geosem/models/viewbridge.py.
 # Set data.root and model.encoder.path before use (nothing is downloaded).
+# ViewBridge's back end (SimRefiner, adaptive dustbin) here is a reconstruction, not ViewBridge's code (it has no
+# public code; docs/model.md "ViewBridge").
 base: vigor_cross_unknown_gs_fg2.yaml
 run:
   name: vigor_cross_unknown_gs_viewbridge

@@ -1,5 +1,7 @@
 # GS-ViewBridge, VIGOR same-area, unknown orientation (paper Table 1, same-area columns).
 # Same training settings as the cross-area experiment; all four cities, same-area lists.
+# ViewBridge's back end (SimRefiner, adaptive dustbin) here is a reconstruction, not ViewBridge's code (it has no
+# public code; docs/model.md "ViewBridge").
 base: vigor_cross_unknown_gs_viewbridge.yaml
 run:
   name: vigor_same_unknown_gs_viewbridge

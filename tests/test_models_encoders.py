@@ -7,7 +7,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from geosem.models.build import build_model
-from geosem.models.encoders import build_encoder
+from geosem.models.encoders import IMAGENET_MEAN, IMAGENET_STD, build_encoder
 from geosem.models.testing import TINY_DINOV2, TINY_SIZES, random_batch, tiny_config
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -20,7 +20,7 @@ def test_tiny_dinov2_token_grid_and_radial_blocks():
     assert out["appearance"].shape == (2, 32, 5, 10)
     assert [f.shape for f in out["radial_feats"]] == [(2, 32, 5, 10)] * 2
     # blocks 11 and 23 are hidden_states[12] and [24], the patch tokens after the CLS token
-    norm = (x - enc.mean) / enc.std
+    norm = (x - enc.mean) / enc.std  # tiny_config keeps the dataclass default input_norm: imagenet
     with torch.no_grad():
         hs = enc.vit(pixel_values=norm, output_hidden_states=True).hidden_states
     assert len(hs) == 25
@@ -29,6 +29,31 @@ def test_tiny_dinov2_token_grid_and_radial_blocks():
     torch.testing.assert_close(out["radial_feats"][1], hs[24][:, 1:].transpose(1, 2).reshape(2, 32, 5, 10))
     assert not torch.allclose(out["radial_feats"][0], out["radial_feats"][1])
     assert all(not p.requires_grad for p in enc.parameters()) and not enc.training
+
+
+@pytest.mark.parametrize("mode", ["fg2_unit", "imagenet"])
+def test_input_norm_is_applied_in_the_encoder_input_path(mode):
+    """fg2_unit feeds DINOv2 the [0, 1] image unchanged (FG^2's code); imagenet the ImageNet-
+    normalised one: the features are the ViT's on exactly that input."""
+    enc = build_encoder(tiny_config("dinov2", **{"model.encoder.input_norm": mode}).model.encoder)
+    x = torch.rand(1, 3, 70, 140)
+    fed = x if mode == "fg2_unit" else (x - torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)) / torch.tensor(
+        IMAGENET_STD).view(1, 3, 1, 1)
+    with torch.no_grad():
+        ref = enc.vit(pixel_values=fed).last_hidden_state[:, 1:].transpose(1, 2).reshape(1, 32, 5, 10)
+    torch.testing.assert_close(enc(x)["appearance"], ref)
+    torch.testing.assert_close(enc.normalise(x), fed)
+
+
+def test_fg2_family_paper_configs_feed_dinov2_the_unit_image_and_bad_choices_fail():
+    from geosem.config import ConfigError, load_config
+
+    for name in ("vigor_cross_unknown_fg2_dagger", "vigor_cross_unknown_gs_fg2", "kitti_pm10_gs_fg2",
+                 "dressd_same_unknown_gs_fg2", "vigor_cross_unknown_viewbridge", "kitti_pm10_viewbridge"):
+        assert load_config(name).model.encoder.input_norm == "fg2_unit", name
+    assert load_config("vigor_cross_unknown_gs_fg2", ["model.encoder.input_norm=imagenet"])
+    with pytest.raises(ConfigError, match="input_norm.*fg2_unit, imagenet"):
+        load_config("vigor_cross_unknown_gs_fg2", ["model.encoder.input_norm=unit"])
 
 
 def test_dinov2_from_local_folder_and_clear_errors(tmp_path):

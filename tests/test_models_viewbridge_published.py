@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from geosem.config import load_config
-from geosem.geometry import BEVGrid
+from geosem.geometry import SE2, BEVGrid
 from geosem.geometry.visibility import occlusion_depth
 from geosem.models.build import build_model
 from geosem.models.testing import TINY_SIZES, random_batch, random_targets, tiny_config
@@ -168,6 +168,56 @@ def test_gradients_reach_every_trainable_tensor_but_the_unused_semantic_head():
     assert not dead
 
 
+def test_vertical_height_supervises_the_learned_height_softmax():
+    """loss.vertical_height: GeoSem's satellite height loss, alone, on ViewBridge's learned height
+    softmax v (pred['height_weights']); it reaches the cross-attention's height projection."""
+    from geosem.losses.objective import height_term, required_targets
+
+    model = _model(**{"loss.vertical_height": True}).train()
+    cfg = model.cfg
+    assert required_targets(cfg) == {"sat_height"}
+    batch = _batch()
+    pred = model(batch)
+    out = model.loss(pred, batch)
+    assert "geom" not in out and "radial_dist" not in out and torch.isfinite(out["height"])
+    ctx = match_context({k: v.detach() for k, v in pred.items()}, batch, cfg)
+    T_gt = SE2.from_yaw_t(batch["gt_yaw_deg"], batch["gt_xy_m"])
+    manual = height_term({"height_weights": pred["height_weights"]}, batch, ctx, T_gt, cfg)
+    torch.testing.assert_close(out["height"], manual)
+    torch.testing.assert_close(out["total"], out["base"] + cfg.loss.lambda_v * out["height"])
+    out["height"].backward()
+    last = f"lifting.blocks.{cfg.model.fg2_blocks - 1}.cross_attn.height.weight"
+    assert dict(model.named_parameters())[last].grad.abs().sum() > 0
+    off = _model().loss(_model()(batch), batch)
+    assert "height" not in off  # default off: the term is absent
+
+
+def test_vertical_height_and_geometry_together_are_refused():
+    model = _model(**{"loss.vertical_height": True, "loss.geometry": True})
+    batch = _batch()
+    with pytest.raises(ValueError, match="set only one of them"):
+        model.loss(model(batch), batch)
+
+
+def test_paper_size_viewbridge_has_fg2s_six_blocks():
+    """FG^2's six 1024-wide cross-attention blocks at paper size: the count grows by exactly five
+    blocks of FG^2's architecture over a one-block build (test_models_fg2arch._block_count)."""
+    from test_models_fg2arch import _block_count
+
+    over = ["model.encoder.name=pointwise", "model.encoder.channels=1024", "model.encoder.trainable=false"]
+    counts = {}
+    for blocks in (6, 1):
+        cfg = load_config("vigor_cross_unknown_viewbridge", over + [f"model.fg2_blocks={blocks}"])
+        model = build_model(cfg)
+        counts[blocks] = sum(p.numel() for k, p in model.named_parameters() if not k.startswith("encoder."))
+        del model
+    m = load_config("vigor_cross_unknown_viewbridge").model
+    assert m.fg2_blocks == 6
+    per_block = _block_count(1024, m.fg2_heads, m.fg2_points, int(1024 * m.fg2_ffn_ratio))
+    assert counts[6] - counts[1] == 5 * per_block
+    assert 60e6 < counts[6] < 75e6, counts[6]
+
+
 def test_checkpoint_roundtrip_reproduces_outputs():
     a, b = _model(seed=0).eval(), _model(seed=1).eval()
     b.load_trainable_state_dict(a.trainable_state_dict())
@@ -202,6 +252,8 @@ def test_viewbridge_configs(name):
     assert (m.backend, m.viewbridge.variant, m.lifting, m.height_mode) == (
         "viewbridge", "viewbridge", "viewbridge_cross_attention", "learned_softmax")
     assert not (cfg.loss.geometry or cfg.loss.semantic or cfg.loss.hard_negative)
+    assert cfg.loss.vertical_height and cfg.loss.lambda_v == 1.0  # ViewBridge's height consistency
+    assert m.fg2_blocks == (1 if name == "synth_viewbridge" else 6)  # FG^2's six at paper size
     if name != "synth_viewbridge":
         assert (m.grid.n, m.grid.n_z, m.num_correspondences, m.descriptor_dim) == (41, 11, 1024, 128)
         assert cfg.loss.beta == (1.0 if name.startswith("kitti") else 100.0)

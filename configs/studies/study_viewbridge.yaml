@@ -1,4 +1,4 @@
-# ViewBridge (our reconstruction of arXiv 2508.10716, model.viewbridge.variant: viewbridge) against
+# ViewBridge (a reconstruction of arXiv 2508.10716, not ViewBridge's code; model.viewbridge.variant: viewbridge) against
 # GS-ViewBridge (paper App. B.6.2) on the synthetic demo set, 3 seeds each, the configs' full
 # RANSAC protocol: the paper's Table 1 comparison (ViewBridge -> GS-ViewBridge) at CPU size.
 # Differences are taken against ViewBridge (paired bootstrap over the test samples, seeds pooled).

@@ -59,6 +59,9 @@ class DataConfig:
     mpp_override: float = 0.0  # > 0: metres per pixel at native tile size for every city (DReSS-D)
     city_mpp: dict[str, float] = field(default_factory=dict)  # extra/overriding per-city m/px at 640 px
     tile_zoom: int = 20  # Web-Mercator zoom of tiles of cities without an m/px entry (DReSS: 18)
+    tile_ref_px: int = 640  # VIGOR layout: the tile size (px) at which one pixel is one zoom-`tile_zoom`
+    # Web-Mercator pixel and in which the label offsets and city_mpp are given (VIGOR: 640 at zoom 20;
+    # DReSS: 224 at zoom 18, its code's "origin size"); 0 = each tile's native size
     shift_range_m: float = 20.0  # KITTI: training / test shift noise range (+-)
     rot_range_deg: float = 10.0  # KITTI: orientation noise range (+-); 180 = unknown orientation
     kitti_tile: str = "north_up"  # KITTI tile: north_up (noise = prior_yaw_deg) | heading_up (tile rotated)

@@ -8,7 +8,8 @@ Layout (``root`` = the ``VIGOR`` folder)::
     (``splits__corrected``: the same names ending in ``__corrected.txt``)
 
 A label line has 13 fields ``pano sat0 dr0 dc0 ... sat3 dr3 dc3``; the camera lies at
-``vigor_offset_to_rowcol(dr, dc, N)`` of an ``N``-pixel tile (offsets are in 640-px units).
+``vigor_offset_to_rowcol(dr, dc, N, ref)`` of an ``N``-pixel tile (offsets are in ``ref``-px units,
+``data.tile_ref_px``: 640 for VIGOR).
 """
 
 from __future__ import annotations
@@ -170,17 +171,28 @@ class VigorDataset(CrossViewDataset):
     def __len__(self) -> int:
         return len(self.items)
 
+    def ref_px(self, native: int) -> int:
+        """``data.tile_ref_px``: the tile size the offsets and zoom refer to (0: the native size)."""
+        ref = int(self.cfg.tile_ref_px)
+        if ref < 0:
+            raise ValueError(f"data.tile_ref_px must be >= 0 (0 = the native tile size), got {ref}")
+        return ref or int(native)
+
     def mpp_native(self, city: str, tile: str, native: int) -> float:
         """Metres per pixel of the native tile: ``mpp_override``, else the per-city table at
-        640 px (``city_mpp`` overrides / extends it), else Web-Mercator at the tile latitude and
-        ``tile_zoom``; the last two scaled by ``640 / native``."""
+        ``tile_ref_px`` (``city_mpp`` overrides / extends it), else one zoom-``tile_zoom``
+        Web-Mercator pixel at the tile latitude per reference pixel
+        (``156543.03392 cos(lat) / 2^zoom``); the last two scaled by ``tile_ref_px / native``.
+        The tile's metric width is therefore ``geosem.geometry.tile_extent_m(lat, zoom, ref)``
+        whatever size it is stored at."""
         if self.cfg.mpp_override > 0:
             return float(self.cfg.mpp_override)
+        ref = self.ref_px(native)
         table = {**self.mpp_table, **dict(self.cfg.city_mpp)}
-        mpp640 = table.get(city)
-        if mpp640 is None:
-            mpp640 = mercator_mpp(tile_latlon(tile)[0], int(self.cfg.tile_zoom))
-        return float(mpp640) * REF_PX / native
+        mpp_ref = table.get(city)
+        if mpp_ref is None:
+            mpp_ref = mercator_mpp(tile_latlon(tile)[0], int(self.cfg.tile_zoom))
+        return float(mpp_ref) * ref / native
 
     def native_size(self, sat_rel: str) -> int:
         n = self._native.get(sat_rel)
@@ -196,7 +208,7 @@ class VigorDataset(CrossViewDataset):
         sat_rel = f"{city}/satellite/{tile}"
         n = self.native_size(sat_rel)
         mpp = self.mpp_native(city, tile, n)
-        row, col = vigor_offset_to_rowcol(dr, dc, n)
+        row, col = vigor_offset_to_rowcol(dr, dc, n, self.ref_px(n))
         xy = SatelliteCanvas(n, n, mpp).to_metres(_t([float(row), float(col)]))
         k, yaw = 0, 0.0
         if self.cfg.orientation == "unknown":

@@ -32,7 +32,10 @@ Satellite canvas
 
 VIGOR labels
     A label ``(dr, dc)`` puts the camera at ``row = 320 + dr``, ``col = 320 - dc`` of the
-    640-pixel tile (scaled by ``size / 640`` for other sizes).
+    640-pixel tile (scaled by ``size / 640`` for other sizes). VIGOR-layout sets whose tiles are
+    another reference size ``ref`` (DReSS: 224 px at zoom 18) count offsets in ``ref`` pixels:
+    ``row = (ref / 2 + dr) size / ref``. A tile's metric width is ``ref`` Web-Mercator pixels at its
+    zoom and latitude (:func:`tile_extent_m`).
 
 KITTI headings
     oxts field 5 is an ENU heading (radians, 0 = east, counter-clockwise):
@@ -70,6 +73,7 @@ from geosem.geometry.canvas import (
     enu_heading_from_yaw,
     latlon_to_world_px,
     mercator_mpp,
+    tile_extent_m,
     vigor_offset_to_rowcol,
     wrap_deg,
     yaw_from_enu_heading,
@@ -89,6 +93,7 @@ __all__ = [
     "latlon_to_world_px",
     "mercator_mpp",
     "roll_yaw_deg",
+    "tile_extent_m",
     "vigor_offset_to_rowcol",
     "wrap_deg",
 ]

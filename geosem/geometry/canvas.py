@@ -47,12 +47,18 @@ def world_px_to_latlon(row, col, zoom: int):
     return lat, lon
 
 
-def vigor_offset_to_rowcol(dr, dc, size: int = VIGOR_NATIVE_SIZE):
-    """VIGOR label offsets -> camera pixel ``(row, col)`` on a ``size``-pixel tile."""
-    s = size / VIGOR_NATIVE_SIZE
-    return (VIGOR_NATIVE_SIZE / 2 + np.asarray(dr, np.float64)) * s, (
-        VIGOR_NATIVE_SIZE / 2 - np.asarray(dc, np.float64)
-    ) * s
+def vigor_offset_to_rowcol(dr, dc, size: int = VIGOR_NATIVE_SIZE, ref: int = VIGOR_NATIVE_SIZE):
+    """VIGOR label offsets (in ``ref``-pixel units: 640 for VIGOR) -> camera pixel ``(row, col)``
+    on a ``size``-pixel tile: ``row = (ref / 2 + dr) size / ref``, ``col = (ref / 2 - dc) size / ref``."""
+    s = size / ref
+    return (ref / 2 + np.asarray(dr, np.float64)) * s, (ref / 2 - np.asarray(dc, np.float64)) * s
+
+
+def tile_extent_m(lat_deg: float, zoom: int, ref_px: int) -> float:
+    """Ground width (m) of a square Web-Mercator tile of ``ref_px`` zoom-``zoom`` pixels at
+    ``lat_deg``: ``ref_px * 156543.03392 cos(lat) / 2^zoom`` (VIGOR 640 px at zoom 20: ~72 m;
+    DReSS 224 px at zoom 18: 83 m in London to 123 m in Rio)."""
+    return float(ref_px) * mercator_mpp(lat_deg, zoom)
 
 
 def rowcol_to_vigor_offset(row, col, size: int = VIGOR_NATIVE_SIZE):

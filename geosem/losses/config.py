@@ -19,7 +19,11 @@ class LossConfig:
     geometry: bool = True  # add L_geom (radial + height supervision)
     semantic: bool = True  # add L_semantic (shared head CE + JS)
     hard_negative: bool = True  # add L_HN (same-class hard negatives)
+    vertical_height: bool = False  # add the satellite height loss ALONE on pred['height_weights'] (the
+    # learned height softmax): ViewBridge's height-consistency supervision (our reconstruction,
+    # docs/model.md "ViewBridge"); L_geom (loss.geometry) already contains this term: set one of the two
     lambda_g: float = 1.0  # weight of L_geom
+    lambda_v: float = 1.0  # weight of the vertical_height term
     lambda_s: float = 1.0  # weight of L_semantic
     lambda_h: float = 1.0  # weight of L_HN
     vce_frame: str = "tile_centre"  # VCE virtual points: tile_centre (FG2, paper) | camera (non-paper)

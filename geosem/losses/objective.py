@@ -2,7 +2,9 @@
 
 ``L = L_base + lambda_g L_geom + lambda_s L_semantic + lambda_h L_HN``; every term is returned
 separately (FP32 scalars). ``cfg.loss.geometry / semantic / hard_negative`` switch the added
-terms: a term that is off is absent from the dict and its targets are not read. The ground
+terms: a term that is off is absent from the dict and its targets are not read.
+``cfg.loss.vertical_height`` (ViewBridge's height consistency, without ``L_geom``) adds the height
+term alone, ``lambda_v * L_height`` on ``pred['height_weights']``. The ground
 radial-head terms (surface, radial_dist, depth, uncertainty) are skipped (absent) for a
 variant whose ``pred`` has no radial head (none of ``surface_logit, radial_logits,
 depth_mean, depth_std``); the height term is always part of ``L_geom``.
@@ -41,6 +43,8 @@ def required_targets(cfg) -> set[str]:
     kinds: set[str] = set()
     if cfg.loss.geometry:
         kinds |= {"grd_depth", "sat_height"}
+    if cfg.loss.vertical_height:
+        kinds |= {"sat_height"}
     if cfg.loss.semantic or cfg.loss.hard_negative:
         kinds |= {"grd_depth", "grd_sem", "sat_sem"}  # ground semantics are lifted with the depth
     if str(cfg.model.encoder.name) == "oracle_sem":  # the diagnostic encoder reads them as features
@@ -104,16 +108,22 @@ def geometry_terms(pred, batch, ctx: MatchContext, T_gt: SE2, cfg) -> dict[str, 
         depth = require(batch, "tgt_grd_depth", "batch")
         valid = require(batch, "tgt_grd_depth_valid", "batch")
         out.update(ground_depth_losses(pred, depth, valid, cfg.model.radial_max_m, cfg.loss.depth_target))
+    out["height"] = height_term(pred, batch, ctx, T_gt, cfg)
+    out["geom"] = sum(out.values())
+    return out
+
+
+def height_term(pred, batch, ctx: MatchContext, T_gt: SE2, cfg) -> torch.Tensor:
+    """Paper eq. height-loss on ``pred['height_weights']`` (the vertical distribution: GS-ViewBridge's
+    ``v``, ViewBridge's learned height softmax) or else ``pred['weights']`` (GS-FG^2's ``w = ell``)."""
     valid_grd = ctx.valid_grd.reshape(-1, ctx.grid.n, ctx.grid.n)
     height = require(batch, "tgt_sat_height", "batch")
     # GS-ViewBridge: satellite height supervision acts on the vertical head v (B.6.2)
     hw = pred["height_weights"] if "height_weights" in pred else require(pred, "weights", "pred")
-    out["height"] = height_loss(
+    return height_loss(
         hw, height, valid_grd, T_gt, ctx.grid, ctx.canvas, ctx.n_sat,
         cfg.loss.height_sigma_bins, cfg.loss.height_eps, _height_target(batch, height, ctx, T_gt, cfg),
     )
-    out["geom"] = sum(out.values())
-    return out
 
 
 def semantic_terms(pred, ctx: MatchContext, lifted: _Lifted, T_gt: SE2) -> dict[str, torch.Tensor]:
@@ -161,9 +171,15 @@ def objective(pred, batch, cfg, generator: torch.Generator | None = None) -> dic
             generator = sample_generators(batch["_draw_seed"], device)
         out = base_terms(ctx, T_gt, cfg, generator)
         total = out["base"]
+        if cfg.loss.geometry and cfg.loss.vertical_height:
+            raise ValueError("loss.vertical_height adds the height term alone and loss.geometry already "
+                             "contains it: set only one of them")
         if cfg.loss.geometry:
             out.update(geometry_terms(pred, batch, ctx, T_gt, cfg))
             total = total + cfg.loss.lambda_g * out["geom"]
+        if cfg.loss.vertical_height:  # ViewBridge: height consistency on its learned height softmax
+            out["height"] = height_term(pred, batch, ctx, T_gt, cfg)
+            total = total + cfg.loss.lambda_v * out["height"]
         lifted = _Lifted(batch, ctx) if (cfg.loss.semantic or cfg.loss.hard_negative) else None
         if cfg.loss.semantic:
             out.update(semantic_terms(pred, ctx, lifted, T_gt))

@@ -23,11 +23,14 @@ def foreign_backend_key(key: str, backend: str) -> bool:
 
 @dataclass
 class EncoderConfig:
+    CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {"input_norm": ("fg2_unit", "imagenet")}
     name: str = "cnn_small"  # registered: dinov2 | cnn_small | cnn_circ | pointwise (tests / debugging)
     path: str = ""  # local folder with DINOv2 weights (from_pretrained, local files only)
     channels: int = 64  # output channels (1024 for DINOv2 ViT-L/14); checked against the encoder
     radial_blocks: list[int] = field(default_factory=lambda: [11, 23])  # DINOv2 blocks for the radial head
-    imagenet_norm: bool = True  # ImageNet mean/std normalisation of inputs
+    input_norm: str = "imagenet"  # what the encoder's input path feeds the network (docs/model.md):
+    # fg2_unit (FG2's code: the [0, 1] image as it is, no normalisation; the FG2-family paper configs)
+    # | imagenet (ImageNet mean / std, the CNN encoders' usual input; non-paper for the FG2 family)
     trainable: bool = False  # train the encoder (CPU demos with cnn_small); False = frozen, eval mode
     init_seed: int = 0  # seed of the deterministic random init (cnn_small, pointwise, hf_config)
     hf_config: dict[str, Any] = field(default_factory=dict)  # dinov2: random-init Dinov2Config kwargs

@@ -15,6 +15,7 @@ from torch import nn
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+INPUT_NORMS = ("fg2_unit", "imagenet")  # model.encoder.input_norm (docs/model.md "Encoders")
 
 
 class Encoder(nn.Module):
@@ -26,7 +27,9 @@ class Encoder(nn.Module):
 
     def __init__(self, cfg: Any) -> None:
         super().__init__()
-        self.imagenet_norm = bool(cfg.imagenet_norm)
+        self.input_norm = str(cfg.input_norm)
+        if self.input_norm not in INPUT_NORMS:
+            raise ValueError(f"model.encoder.input_norm={self.input_norm!r}; known: {', '.join(INPUT_NORMS)}")
         self.trainable = bool(cfg.trainable)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
@@ -56,14 +59,20 @@ class Encoder(nn.Module):
         """``wrap``: a 360-degree panorama (roll-equivariant encoders pad its width circularly)."""
         if images.dim() != 4 or images.shape[1] != 3:
             raise ValueError(f"encoder input must be [B, 3, H, W] in [0, 1], got {list(images.shape)}")
-        x = self._fit_stride(images)
-        if self.imagenet_norm:
-            x = (x - self.mean.to(x)) / self.std.to(x)
+        x = self.normalise(self._fit_stride(images))
         grad = contextlib.nullcontext() if self.trainable else torch.no_grad()
         with grad:
             if self.roll_equivariant:
                 return self.features(x, with_radial, wrap=wrap)
             return self.features(x, with_radial)
+
+    def normalise(self, x: torch.Tensor) -> torch.Tensor:
+        """``[B, 3, H, W]`` in ``[0, 1]`` -> what the network reads (``model.encoder.input_norm``):
+        ``fg2_unit`` the image as it is (FG^2's code feeds DINOv2 the unnormalised ``[0, 1]``
+        image: ``Resize`` + ``ToTensor``, no ``Normalize``), ``imagenet`` ImageNet mean / std."""
+        if self.input_norm == "imagenet":
+            return (x - self.mean.to(x)) / self.std.to(x)
+        return x
 
     def _fit_stride(self, x: torch.Tensor) -> torch.Tensor:
         s = self.stride

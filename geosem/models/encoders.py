@@ -3,8 +3,10 @@
 ``Encoder.forward(images [B, 3, H, W] in [0, 1]) -> {"appearance": [B, C, h, w],
 "radial_feats": list of [B, C', h, w]}``. Inputs whose size is not a multiple of the encoder
 stride are resized (bilinear) to the nearest multiple, so the feature map always covers the
-whole image (the lifting relies on it). ImageNet normalisation happens inside when
-``encoder.imagenet_norm``. A frozen encoder (the default) has ``requires_grad=False`` and stays
+whole image (the lifting relies on it). The input normalisation ``encoder.input_norm`` happens
+inside, in this input path (:data:`INPUT_NORMS`): ``fg2_unit`` feeds the ``[0, 1]`` image as it is
+(FG^2's code: ``Resize`` + ``ToTensor``, no ``Normalize``), ``imagenet`` subtracts the ImageNet mean
+and divides by its std. A frozen encoder (the default) has ``requires_grad=False`` and stays
 in eval mode whatever ``.train()`` is called with; the model runs it inside the BF16 feature
 region and casts its outputs to float32 afterwards.
 """

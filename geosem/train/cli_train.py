@@ -181,7 +181,8 @@ def ensure_synthetic(cfg) -> None:
                                 f"(geosem.data.synth.generate) is not available to make it") from e
 
     print(f"generating the '{preset}' synthetic data set under {root.parent} ...", file=sys.stderr)
-    generate(preset, root.parent, seed=int(cfg.data.synth_seed))
+    sets = ("dressd",) if cfg.data.dataset == "dressd" else ("vigor", "kitti")  # DReSS-D: on request only
+    generate(preset, root.parent, seed=int(cfg.data.synth_seed), datasets=sets)
     _ensure_teacher_like(cfg)
 
 

@@ -1,4 +1,4 @@
-"""``geosem synth``: generate a synthetic cross-view data set (VIGOR and KITTI layouts)."""
+"""``geosem synth``: generate a synthetic cross-view data set (VIGOR, KITTI and DReSS-D layouts)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--preset", default="demo", help="tiny | demo | study | bench (default: demo)")
     parser.add_argument("--out", required=True, help="output folder (gets VIGOR/, KITTI/, synth_info.json)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    parser.add_argument("--datasets", default="vigor,kitti", help="comma-separated: vigor,kitti")
+    parser.add_argument("--datasets", default="vigor,kitti",
+                        help="comma-separated: vigor,kitti,dressd (dressd: the DReSS-D layout, eight cities)")
     parser.add_argument("--force", action="store_true", help="regenerate even if present")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--teacher-like", action="store_true",

@@ -11,8 +11,9 @@ from geosem.data.synth.presets import SYNTH_VERSION, get_preset
 
 INFO = "synth_info.json"
 MARKER = ".geosem_synth"
-ROOTS = {"vigor": "VIGOR", "kitti": "KITTI"}
-DATASETS = ("vigor", "kitti")
+ROOTS = {"vigor": "VIGOR", "kitti": "KITTI", "dressd": "DReSS-D"}
+DATASETS = ("vigor", "kitti", "dressd")
+DEFAULT_DATASETS = ("vigor", "kitti")  # what `generate` writes when not told (dressd on request)
 
 
 def _parse_datasets(datasets) -> tuple[str, ...]:
@@ -50,7 +51,7 @@ def existing_info(out: str | Path) -> dict | None:
         return None
 
 
-def is_generated(out: str | Path, preset: str, seed: int = 0, datasets=DATASETS) -> bool:
+def is_generated(out: str | Path, preset: str, seed: int = 0, datasets=DEFAULT_DATASETS) -> bool:
     info = existing_info(out)
     want = {
         "preset": preset,
@@ -62,9 +63,11 @@ def is_generated(out: str | Path, preset: str, seed: int = 0, datasets=DATASETS)
 
 
 def generate(
-    preset: str, out: str | Path, seed: int = 0, datasets=DATASETS, force: bool = False, progress: bool = True
+    preset: str, out: str | Path, seed: int = 0, datasets=DEFAULT_DATASETS, force: bool = False,
+    progress: bool = True
 ) -> dict:
-    """Write the synthetic data sets of ``preset`` under ``out`` (``VIGOR/``, ``KITTI/``).
+    """Write the synthetic data sets of ``preset`` under ``out`` (``VIGOR/``, ``KITTI/``; ``DReSS-D/``
+    when ``datasets`` names ``dressd``).
 
     Deterministic from ``seed``. When ``out`` already holds this preset, seed, version and
     data sets it is left alone (``force`` regenerates). ``synth_info.json`` is written last, so
@@ -72,7 +75,7 @@ def generate(
     """
     from tqdm import tqdm
 
-    from geosem.data.synth import kitti, vigor
+    from geosem.data.synth import dressd, kitti, vigor
 
     p = get_preset(preset)
     sets = _parse_datasets(datasets)
@@ -85,7 +88,8 @@ def generate(
     (out / INFO).unlink(missing_ok=True)
     for name in sets:
         _fresh_root(out / ROOTS[name])
-    total = (vigor.n_items(p) if "vigor" in sets else 0) + (kitti.n_items(p) if "kitti" in sets else 0)
+    total = sum(mod.n_items(p) for key, mod in (("vigor", vigor), ("kitti", kitti), ("dressd", dressd))
+                if key in sets)
     t0 = time.time()
     info = {"preset": preset, "seed": int(seed), "version": SYNTH_VERSION, "datasets": list(sets)}
     with tqdm(total=total, desc=f"synth {preset}", unit="img", disable=None if progress else True) as bar:
@@ -93,6 +97,8 @@ def generate(
             info["vigor"] = vigor.write_vigor(out, p, seed, bar)
         if "kitti" in sets:
             info["kitti"] = kitti.write_kitti(out, p, seed, bar)
+        if "dressd" in sets:
+            info["dressd"] = dressd.write_dressd(out, p, seed, bar)
     info["seconds"] = round(time.time() - t0, 2)
     (out / INFO).write_text(json.dumps(info, indent=2, sort_keys=True) + "\n", encoding="utf-8")
     info["skipped"] = False
@@ -109,6 +115,9 @@ def summary(info: dict) -> str:
         lines.append(
             f"  VIGOR {name}: {c['panoramas']} panoramas, {c['tiles']} tiles, {c['sat_mpp']:.4f} m/px"
         )
+    for name, c in info.get("dressd", {}).get("cities", {}).items():
+        lines.append(f"  DReSS-D {name}: {c['panoramas']} panoramas, {c['tiles']} tiles, "
+                     f"{c['sat_mpp']:.4f} m/px ({c['tile_m']:.1f} m)")
     if "kitti" in info:
         k = info["kitti"]
         lines.append(

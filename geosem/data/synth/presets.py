@@ -182,6 +182,8 @@ class Preset:
     supersample: int = 2  # ground images rendered at this factor and area-averaged
     max_range_m: float = 120.0  # rays that meet nothing within this range see sky / haze
     margin_m: float = 60.0  # world beyond the outermost tiles / drive path
+    dressd_lattice: tuple[int, int] = (3, 3)  # DReSS-D layout: tile centres per city, 112 zoom-18 px apart
+    dressd_panos_per_city: int = 4  # DReSS-D layout: panoramas per city (eight cities)
     notes: dict = field(default_factory=dict)
 
 

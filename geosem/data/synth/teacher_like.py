@@ -42,7 +42,8 @@ EXACT_DIR = T.SYNTHETIC_TARGET_DIRS["exact"]
 TEACHER_LIKE_DIR = T.SYNTHETIC_TARGET_DIRS["teacher_like"]
 MARKER = "teacher_like.json"
 KINDS = ("grd_depth", "sat_height", "grd_sem", "sat_sem")
-CAM_HEIGHT_M = {"vigor": 2.5, "kitti": 1.65}
+CAM_HEIGHT_M = {"vigor": 2.5, "kitti": 1.65, "dressd": 2.5}
+PANORAMIC = ("vigor", "dressd")  # equirectangular ground views (wrap horizontally)
 
 
 # ---------------------------------------------------------------- small image helpers
@@ -237,10 +238,10 @@ def derive(root: str | Path, cfg, dataset: str = "vigor", progress: bool = False
             rel = _image_rel(path.relative_to(exact_dir / kind).as_posix())
             exact = T.read_target(exact_dir, kind, rel)
             rng = _rng(cfg.seed, rel, kind)
-            wrap = dataset == "vigor" and kind.startswith("grd")
+            wrap = dataset in PANORAMIC and kind.startswith("grd")
             if kind == "grd_depth":
                 hw = exact["depth_m"].shape
-                if dataset == "vigor":
+                if dataset in PANORAMIC:
                     rays = rays_cache.setdefault(hw, equirect_rays(*hw))
                 else:
                     rays = _kitti_rays(root, rel, hw)
