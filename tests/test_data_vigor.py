@@ -148,7 +148,7 @@ def test_dressd_is_vigor_layout_configured_by_cities_and_resolution(vroot):
     assert m.mpp_native == pytest.approx(mercator_mpp(lat, 18) * 640 / 128)  # no built-in table
     ds = build_dataset(data_cfg(dataset="dressd", root=str(vroot), mpp_override=0.3), "test")
     assert ds.describe(0).mpp_native == 0.3
-    with pytest.raises(DataError, match="needs data.train_cities and data.test_cities"):
+    with pytest.raises(DataError, match="needs data.test_cities .*DReSS.s code uses"):
         build_dataset(data_cfg(dataset="dressd", root=str(vroot), area="cross"), "test")
     cross = data_cfg(dataset="dressd", root=str(vroot), area="cross", train_cities=["Seattle"],
                      test_cities=["NewYork"])

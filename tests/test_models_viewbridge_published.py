@@ -215,7 +215,7 @@ def test_paper_size_viewbridge_has_fg2s_six_blocks():
     assert m.fg2_blocks == 6
     per_block = _block_count(1024, m.fg2_heads, m.fg2_points, int(1024 * m.fg2_ffn_ratio))
     assert counts[6] - counts[1] == 5 * per_block
-    assert 60e6 < counts[6] < 75e6, counts[6]
+    assert 100e6 < counts[6] < 105e6, counts[6]  # 102.87 M (docs/model.md "ViewBridge")
 
 
 def test_checkpoint_roundtrip_reproduces_outputs():

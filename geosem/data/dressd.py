@@ -74,7 +74,8 @@ class DressDDataset(VigorDataset):
         missing = []
         for city in required_cities(cfg, split):
             if not (labels / city).is_dir():
-                missing.append(f"{city}: no folder {labels / city} (expected {stem}.txt and satellite_list.txt)")
+                missing.append(f"{city}: no folder {labels / city} "
+                               f"(expected {stem}.txt and satellite_list.txt)")
                 continue
             try:
                 label_file(root, str(cfg.label_root), city, stem)

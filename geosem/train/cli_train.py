@@ -181,8 +181,8 @@ def ensure_synthetic(cfg) -> None:
                                 f"(geosem.data.synth.generate) is not available to make it") from e
 
     print(f"generating the '{preset}' synthetic data set under {root.parent} ...", file=sys.stderr)
-    sets = ("dressd",) if cfg.data.dataset == "dressd" else ("vigor", "kitti")  # DReSS-D: on request only
-    generate(preset, root.parent, seed=int(cfg.data.synth_seed), datasets=sets)
+    sets = {"datasets": ("dressd",)} if cfg.data.dataset == "dressd" else {}  # DReSS-D only on request
+    generate(preset, root.parent, seed=int(cfg.data.synth_seed), **sets)
     _ensure_teacher_like(cfg)
 
 

@@ -137,7 +137,8 @@ def write_city(out: Path, city_idx: int, name: str, preset: Preset, seed: int, s
         sink.put(rel, tile_targets(tile))
         bar.update(1)
     lines = []
-    for r, c in place_panos(world, mf, preset, np.random.default_rng([seed, city_idx, 2]), grid, n_panos, lay):
+    spots = place_panos(world, mf, preset, np.random.default_rng([seed, city_idx, 2]), grid, n_panos, lay)
+    for r, c in spots:
         lat, lon = mf.xy_to_latlon(*mf.px_to_xy(r, c))
         fname = f"{pano_id(rng)},{lat:.6f},{lon:.6f},.jpg"
         rgb, hits = render_ground(
