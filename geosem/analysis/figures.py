@@ -81,7 +81,7 @@ def diagnose_figure(path: Path, sample: dict, ctx, c, i: int, n_queries: int = 4
     ax = fig.add_subplot(gs[1, 3])
     viz.draw_tile(ax, sat * 0.4, mpp, title="column mass sum_k w under the GT pose")
     if sample.get("mass") is not None:
-        m_img, m_in = ground_over_tile(sample["mass"].reshape(1, grid.n, grid.n), T, grid,
+        m_img, m_in = ground_over_tile(sample["mass"].reshape(1, *grid.shape), T, grid,
                                        tuple(sat.shape[-2:]), mpp)
         im = viz.draw_heatmap(ax, m_img[..., 0], extent, alpha=0.8, cmap="viridis", vmin=0.0, mask=m_in)
         fig.colorbar(im, ax=ax, fraction=0.046)

@@ -1,6 +1,6 @@
 """Visible-surface geometry on the BEV grid (ViewBridge's Surface Model, docs/model.md).
 
-A column ``(i, j)`` of the ``n x n`` grid (``BEVGrid``, camera at the origin, heights relative to
+A column ``(i, j)`` of the ``rows x n`` grid (``BEVGrid``, camera at the origin, heights relative to
 the camera) carries one surface point at height ``h_ij`` and horizontal distance ``r_ij``. The
 camera sees it unless a nearer surface on the same horizontal ray rises above the line of sight:
 the line from the camera through a nearer point ``(t r_ij, h(t p_ij))`` (``0 < t < 1``) reaches
@@ -43,13 +43,14 @@ def ray_samples(grid: BEVGrid, samples: int) -> tuple[torch.Tensor, torch.Tensor
 
 
 def occlusion_depth(height: torch.Tensor, grid: BEVGrid, samples: int) -> torch.Tensor:
-    """``height [B, n, n]`` (metres, relative to the camera) -> occlusion depth ``d [B, n, n]``
+    """``height [B, rows, n]`` (metres, relative to the camera) -> occlusion depth ``d [B, rows, n]``
     (module docstring; ``-inf`` for cells closer than 2.5 pitches)."""
-    b, n = height.shape[0], grid.n
-    if height.shape[1:] != (n, n):
-        raise ValueError(f"occlusion_depth: height is {tuple(height.shape)}, expected [B, {n}, {n}]")
+    b, shape = height.shape[0], grid.shape
+    if tuple(height.shape[1:]) != shape:
+        raise ValueError(f"occlusion_depth: height is {tuple(height.shape)}, "
+                         f"expected [B, {shape[0]}, {shape[1]}]")
     xy_norm, t, ok = (x.to(height.device) for x in ray_samples(grid, samples))
     g = xy_norm.to(height.dtype)[None].expand(b, -1, -1, -1)  # [B, N, S, 2]
     h_t = F.grid_sample(height[:, None], g, mode="bilinear", padding_mode="border", align_corners=True)[:, 0]
     sight = torch.where(ok, h_t / t.to(height.dtype), torch.full_like(h_t, float("-inf")))  # [B, N, S]
-    return sight.amax(dim=-1).reshape(b, n, n) - height
+    return sight.amax(dim=-1).reshape(b, *shape) - height

@@ -81,7 +81,7 @@ def positives_grd_to_sat(xy_grd, T_gt: SE2, canvas: SatelliteCanvas, n_sat: int)
 
 def positives_sat_to_grd(xy_sat, T_gt: SE2, grid: BEVGrid):
     """Ground cell of each satellite cell under ``T_gt``: flat ``[B, Ns]`` and inside ``[B, Ns]``."""
-    return flat_cell(grid.metres_to_cell(T_gt.inverse().apply(xy_sat)), grid.n)
+    return grid.nearest_cell(T_gt.inverse().apply(xy_sat))
 
 
 def _directional_mean(nll: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

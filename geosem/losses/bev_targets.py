@@ -58,23 +58,23 @@ def lift_grd_to_bev(
     """Average per-pixel ``values [B, C, Hg, Wg]`` into BEV cells by their surface points.
 
     ``depth [B, Hg, Wg]``: radial distance along each ray (m); ``valid [B, Hg, Wg]``.
-    Returns ``bev [B, C, n, n]`` (0 where nothing was observed) and ``visibility [B, n, n]``
+    Returns ``bev [B, C, rows, n]`` (0 where nothing was observed) and ``visibility [B, rows, n]``
     (see the module docstring).
     """
     b, c, hg, wg = values.shape
-    n = grid.n
+    shape, cells = grid.shape, grid.cells
     rays = ground_rays(camera, hg, wg, b, values.device)
     xyz = rays * depth.float()[..., None]
-    rc = torch.round(grid.metres_to_cell(xyz[..., :2]))
-    inside = (rc >= 0).all(-1) & (rc <= n - 1).all(-1) & valid.bool() & (depth > 0)
-    flat = (rc[..., 0] * n + rc[..., 1]).clamp(0, n * n - 1).long().reshape(b, -1)
+    flat, inside = grid.nearest_cell(xyz[..., :2])
+    inside = inside & valid.bool() & (depth > 0)
+    flat = flat.reshape(b, -1)
     w = inside.reshape(b, -1).float()
-    count = torch.zeros(b, n * n, device=values.device).scatter_add_(1, flat, w)
+    count = torch.zeros(b, cells, device=values.device).scatter_add_(1, flat, w)
     vals = values.float().reshape(b, c, -1) * w[:, None]
-    sums = torch.zeros(b, c, n * n, device=values.device)
+    sums = torch.zeros(b, c, cells, device=values.device)
     sums = sums.scatter_add_(2, flat[:, None].expand(-1, c, -1), vals)
     bev = sums / count.clamp_min(1.0)[:, None]
-    return bev.reshape(b, c, n, n), (count > 0).float().reshape(b, n, n)
+    return bev.reshape(b, c, *shape), (count > 0).float().reshape(b, *shape)
 
 
 def _canvas_mpp(canvas: SatelliteCanvas, b: int, device=None) -> SatelliteCanvas:
@@ -95,7 +95,7 @@ def warp_sat_to_grd(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Bilinearly sample a satellite-grid field ``[B, C, n_s, n_s]`` at the ground cells.
 
-    Returns ``[B, C, n, n]`` and ``valid [B, n, n]`` (the ground cell centre lies on the tile).
+    Returns ``[B, C, rows, n]`` and ``valid [B, rows, n]`` (the ground cell centre lies on the tile).
     """
     b = field_sat.shape[0]
     cv = _canvas_mpp(canvas, b, field_sat.device)
@@ -104,14 +104,14 @@ def warp_sat_to_grd(
     norm = cv.to_normalised(xy_sat.float())  # [B, N, 2]
     out = F.grid_sample(field_sat.float(), norm[:, None], mode="bilinear", padding_mode="border",
                         align_corners=False)
-    return out.reshape(b, -1, grid.n, grid.n), _inside(norm).reshape(b, grid.n, grid.n)
+    return out.reshape(b, -1, *grid.shape), _inside(norm).reshape(b, *grid.shape)
 
 
 def warp_grd_to_sat(
     field_grd: torch.Tensor, T_sat_from_grd: SE2, grid: BEVGrid, canvas: SatelliteCanvas,
     n_sat: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Bilinearly sample a ground-grid field ``[B, C, n, n]`` at the satellite cells.
+    """Bilinearly sample a ground-grid field ``[B, C, rows, n]`` at the satellite cells.
 
     Returns ``[B, C, n_sat, n_sat]`` and ``valid [B, n_sat, n_sat]`` (the satellite cell centre
     lies within the ground grid's outer cell centres).

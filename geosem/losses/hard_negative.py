@@ -26,17 +26,27 @@ from geosem.losses.reduce import pooled_ratio
 from geosem.matching import NEG
 
 
-def bilinear_neighbours(pos: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def grid_shape(n: int | tuple[int, int]) -> tuple[int, int]:
+    """``(rows, cols)`` of an ``n x n`` grid (an int) or of a ``(rows, cols)`` grid."""
+    return (int(n), int(n)) if isinstance(n, int) else (int(n[0]), int(n[1]))
+
+
+def bilinear_neighbours(
+    pos: torch.Tensor, n: int | tuple[int, int]
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Flat indices ``[B, A, 4]``, weights ``[B, A, 4]`` and ``inside [B, A]`` of the bilinear
-    neighbours of continuous ``(row, col)`` positions ``pos [B, A, 2]`` on an ``n x n`` grid
-    (integers are cell centres)."""
-    inside = ((pos >= 0) & (pos <= n - 1)).all(-1)
-    p = pos.clamp(0, n - 1)
-    p0 = p.floor().clamp(max=n - 2)
+    neighbours of continuous ``(row, col)`` positions ``pos [B, A, 2]`` on an ``n x n`` grid, or a
+    ``(rows, cols)`` one (integers are cell centres)."""
+    rows, cols = grid_shape(n)
+    hi = pos.new_tensor([rows - 1, cols - 1])
+    inside = ((pos >= 0) & (pos <= hi)).all(-1)
+    p = torch.minimum(pos.clamp_min(0), hi)
+    p0 = torch.minimum(p.floor(), (hi - 1).clamp_min(0))
     f = p - p0
     r0, c0 = p0[..., 0].long(), p0[..., 1].long()
     fr, fc = f[..., 0], f[..., 1]
-    idx = torch.stack([r0 * n + c0, r0 * n + c0 + 1, (r0 + 1) * n + c0, (r0 + 1) * n + c0 + 1], -1)
+    top, bottom = r0 * cols + c0, (r0 + 1) * cols + c0
+    idx = torch.stack([top, top + 1, bottom, bottom + 1], -1)
     w = torch.stack([(1 - fr) * (1 - fc), (1 - fr) * fc, fr * (1 - fc), fr * fc], -1)
     return idx, w, inside
 
@@ -47,24 +57,26 @@ def gather_cells(field: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return field.gather(1, idx.reshape(b, -1)).reshape(idx.shape)
 
 
-def outside_radius(pos: torch.Tensor, n: int, radius: int) -> torch.Tensor:
-    """``[B, A, n * n]``: cell farther than ``radius`` (Chebyshev) from ``round(pos)``."""
-    centre = pos.clamp(0, n - 1).round()
-    cells = torch.arange(n * n, device=pos.device)
-    rows, cols = (cells // n).float(), (cells % n).float()
-    cheb = torch.maximum((rows - centre[..., 0:1]).abs(), (cols - centre[..., 1:2]).abs())
+def outside_radius(pos: torch.Tensor, n: int | tuple[int, int], radius: int) -> torch.Tensor:
+    """``[B, A, rows * cols]``: cell farther than ``radius`` (Chebyshev) from ``round(pos)``."""
+    rows, cols = grid_shape(n)
+    centre = torch.minimum(pos.clamp_min(0), pos.new_tensor([rows - 1, cols - 1])).round()
+    cells = torch.arange(rows * cols, device=pos.device)
+    r, c = (cells // cols).float(), (cells % cols).float()
+    cheb = torch.maximum((r - centre[..., 0:1]).abs(), (c - centre[..., 1:2]).abs())
     return cheb > radius
 
 
 def directional_hn(
-    logits: torch.Tensor, pos: torch.Tensor, n_y: int, valid_y: torch.Tensor,
+    logits: torch.Tensor, pos: torch.Tensor, n_y: int | tuple[int, int], valid_y: torch.Tensor,
     anchor_ok: torch.Tensor, alpha: torch.Tensor, anchor_cls: torch.Tensor,
     cand_cls: torch.Tensor, cand_ok: torch.Tensor, topk: int = 32, radius: int = 1,
 ) -> torch.Tensor:
     """One direction of eq. directional-hard-negative.
 
     ``logits [B, A, Ny]`` (anchor rows, Y-cell columns), ``pos [B, A, 2]`` continuous positions
-    in Y's ``n_y x n_y`` grid, ``valid_y [B, Ny]``, ``anchor_ok / alpha / anchor_cls [B, A]``,
+    in Y's ``n_y x n_y`` (or ``(rows, cols)``) grid, ``valid_y [B, Ny]``,
+    ``anchor_ok / alpha / anchor_cls [B, A]``,
     ``cand_cls / cand_ok [B, Ny]`` (``cand_ok``: valid and confident).
     """
     idx, w, inside = bilinear_neighbours(pos, n_y)

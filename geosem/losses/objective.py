@@ -116,7 +116,7 @@ def geometry_terms(pred, batch, ctx: MatchContext, T_gt: SE2, cfg) -> dict[str, 
 def height_term(pred, batch, ctx: MatchContext, T_gt: SE2, cfg) -> torch.Tensor:
     """Paper eq. height-loss on ``pred['height_weights']`` (the vertical distribution: GS-ViewBridge's
     ``v``, ViewBridge's learned height softmax) or else ``pred['weights']`` (GS-FG^2's ``w = ell``)."""
-    valid_grd = ctx.valid_grd.reshape(-1, ctx.grid.n, ctx.grid.n)
+    valid_grd = ctx.valid_grd.reshape(-1, *ctx.grid.shape)
     height = require(batch, "tgt_sat_height", "batch")
     # GS-ViewBridge: satellite height supervision acts on the vertical head v (B.6.2)
     hw = pred["height_weights"] if "height_weights" in pred else require(pred, "weights", "pred")
@@ -127,8 +127,8 @@ def height_term(pred, batch, ctx: MatchContext, T_gt: SE2, cfg) -> torch.Tensor:
 
 
 def semantic_terms(pred, ctx: MatchContext, lifted: _Lifted, T_gt: SE2) -> dict[str, torch.Tensor]:
-    n, b = ctx.grid.n, ctx.logits.shape[0]
-    vg = ctx.valid_grd.reshape(b, n, n)
+    b = ctx.logits.shape[0]
+    vg = ctx.valid_grd.reshape(b, *ctx.grid.shape)
     vs = ctx.valid_sat.reshape(b, ctx.n_sat, ctx.n_sat)
     logit_g = require(pred, "sem_logits_grd", "pred")
     logit_s = require(pred, "sem_logits_sat", "pred")
@@ -152,9 +152,9 @@ def hard_negative_term(ctx: MatchContext, lifted: _Lifted, T_gt: SE2, cfg) -> to
     g2s = directional_hn(ctx.logits.transpose(1, 2), pos_s, ctx.n_sat, vs, seen_g & (conf_g >= thr),
                          vis_g * conf_g, cls_g, cls_s, vs & (conf_s >= thr), k, rad)
     pos_g = ctx.grid.metres_to_cell(T_gt.inverse().apply(ctx.xy_sat))  # sat anchors in the ground grid
-    idx, w, _ = bilinear_neighbours(pos_g, ctx.grid.n)
+    idx, w, _ = bilinear_neighbours(pos_g, ctx.grid.shape)
     vis_at = (gather_cells(vis_g, idx) * w).sum(-1)  # the ground visibility warped to the anchor
-    s2g = directional_hn(ctx.logits, pos_g, ctx.grid.n, vg, vs & (conf_s >= thr), vis_at * conf_s,
+    s2g = directional_hn(ctx.logits, pos_g, ctx.grid.shape, vg, vs & (conf_s >= thr), vis_at * conf_s,
                          cls_s, cls_g, seen_g & (conf_g >= thr), k, rad)
     return 0.5 * (g2s + s2g)
 

@@ -50,6 +50,8 @@ class GridConfig:
     n_z: int = 11  # query heights
     z_min: float = -10.0  # lowest query height relative to the camera (m)
     z_max: float = 10.0  # highest query height (m)
+    front_only: bool = False  # only the n // 2 + 1 rows in front of the camera (y >= 0; FG2's KITTI
+    # grid for a front camera, geosem.geometry.BEVGrid); needs an odd n
 
 
 @dataclass

@@ -108,10 +108,11 @@ class FG2Block(nn.Module):
         self.drop = nn.Dropout(dropout)
 
     def forward(
-        self, x: torch.Tensor, bev_ref: torch.Tensor, n: int, ctx: CrossContext
+        self, x: torch.Tensor, bev_ref: torch.Tensor, shape: tuple[int, int], ctx: CrossContext
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``x [B, n*n, C]``, ``bev_ref [B, n*n, 2]`` -> ``(x [B, n*n, C], w [B, n*n, n_z])``."""
-        x = self.norm1(x + self.drop(self.self_attn(x, x, (n, n), bev_ref)))
+        """``x [B, rows*cols, C]``, ``bev_ref [B, rows*cols, 2]``, ``shape = (rows, cols)`` of the BEV
+        -> ``(x [B, rows*cols, C], w [B, rows*cols, n_z])``."""
+        x = self.norm1(x + self.drop(self.self_attn(x, x, tuple(shape), bev_ref)))
         ca, w = self.cross_attn(x, ctx)
         x = self.norm2(x + self.drop(ca))
         return self.norm3(x + self.ffn(x)), w
@@ -119,7 +120,7 @@ class FG2Block(nn.Module):
 
 @LIFTINGS.register("fg2_cross_attention")
 class FG2CrossAttentionLifting(nn.Module):
-    """``(lifter, F_G [B, C, h, w], lg, likelihood) -> (F_BEV [B, C, n, n], w [B, n, n, n_z])``;
+    """``(lifter, F_G [B, C, h, w], lg, likelihood) -> (F_BEV [B, C, rows, n], w [B, rows, n, n_z])``;
     ``w`` is the last block's height softmax (FG^2's ``height_index`` is its argmax)."""
 
     has_context = True  # the blocks are the BEV context: no planar blocks after it
@@ -132,23 +133,23 @@ class FG2CrossAttentionLifting(nn.Module):
                 "model.lifting=fg2_cross_attention weights the heights with its own learned softmax; "
                 f"set model.height_mode=learned_softmax (got {cfg_model.height_mode!r})"
             )
-        n, c = grid.n, int(channels)
+        c, (rows, cols) = int(channels), grid.shape
         blocks, heads, points = int(cfg_model.fg2_blocks), int(cfg_model.fg2_heads), int(cfg_model.fg2_points)
         if blocks < 1 or points < 1:
             raise ValueError(f"model.fg2_blocks and model.fg2_points must be >= 1, got {blocks}, {points}")
-        self.n, self.n_z = n, grid.n_z
+        self.shape, self.cells, self.n_z = (rows, cols), rows * cols, grid.n_z
         self.chunk, self.use_checkpoint = int(cfg_model.lift_chunk), bool(cfg_model.lift_checkpoint)
-        self.queries = nn.Parameter(torch.rand(n * n, c))  # FG^2's init (torch.rand), registered here
+        self.queries = nn.Parameter(torch.rand(rows * cols, c))  # FG^2's init (torch.rand), registered here
         hidden = int(round(c * float(cfg_model.fg2_ffn_ratio)))
         self.blocks = nn.ModuleList(
             FG2Block(c, heads, points, hidden, float(cfg_model.fg2_dropout)) for _ in range(blocks)
         )
-        centres = torch.arange(n, dtype=torch.float32) + 0.5
-        rows, cols = torch.meshgrid(centres, centres, indexing="ij")
-        self.register_buffer("bev_ref", torch.stack([cols, rows], -1).reshape(n * n, 2), persistent=False)
+        r, q = torch.meshgrid(torch.arange(rows, dtype=torch.float32) + 0.5,
+                              torch.arange(cols, dtype=torch.float32) + 0.5, indexing="ij")
+        self.register_buffer("bev_ref", torch.stack([q, r], -1).reshape(rows * cols, 2), persistent=False)
 
     def _chunks(self, b: int, c: int) -> list[tuple[int, int]]:
-        per_height = b * c * self.n * self.n * self.blocks[0].cross_attn.attn.points
+        per_height = b * c * self.cells * self.blocks[0].cross_attn.attn.points
         size = self.chunk or max(1, CHUNK_BUDGET // per_height)
         return [(k, min(k + size, self.n_z)) for k in range(0, self.n_z, size)]
 
@@ -156,7 +157,7 @@ class FG2CrossAttentionLifting(nn.Module):
         self, lifter: Lifter, feat: torch.Tensor, lg: LiftGrid, likelihood: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         b, c, h, w_ = feat.shape
-        n, nn_ = self.n, self.n * self.n
+        nn_ = self.cells
         chunks = self._chunks(b, c)
         ctx = CrossContext(
             tokens=feat.flatten(2).transpose(1, 2), hw=(h, w_),
@@ -167,9 +168,9 @@ class FG2CrossAttentionLifting(nn.Module):
         bev_ref = self.bev_ref[None].expand(b, -1, -1)
         w = None
         for block in self.blocks:
-            x, w = block(x, bev_ref, n, ctx)
-        bev = x.transpose(1, 2).reshape(b, c, n, n)
-        return bev, w.reshape(b, n, n, self.n_z)
+            x, w = block(x, bev_ref, self.shape, ctx)
+        bev = x.transpose(1, 2).reshape(b, c, *self.shape)
+        return bev, w.reshape(b, *self.shape, self.n_z)
 
 
 @LIFTINGS.register("viewbridge_cross_attention")

@@ -32,10 +32,10 @@ RADIAL_KEYS = ("surface_logit", "radial_logits", "depth_mean", "depth_std")
 
 def bev_grid(cfg_grid: Any) -> BEVGrid:
     """``BEVGrid`` from ``model.grid`` (a DictConfig or a GridConfig), with its values checked."""
-    keys = ("n", "extent", "n_z", "z_min", "z_max")
+    keys = ("n", "extent", "n_z", "z_min", "z_max", "front_only")
     if dataclasses.is_dataclass(cfg_grid):
         cfg_grid = dataclasses.asdict(cfg_grid)
-    g = BEVGrid(**{k: cfg_grid[k] for k in keys})
+    g = BEVGrid(**{k: cfg_grid[k] for k in keys if k in cfg_grid})
     if g.n < 2 or g.n_z < 1 or g.extent <= 0 or g.z_max < g.z_min:
         raise ValueError(f"model.grid: need n >= 2, n_z >= 1, extent > 0, z_max >= z_min; got {g}")
     return g
@@ -87,7 +87,7 @@ class GSFG2(nn.Module):
             self.ground = GroundProjection(build_projector(m, "grd", c))
         else:
             self.ground = GroundBranch(
-                c, self.grid.n, m.planar_dim, m.planar_blocks, m.planar_heads, m.planar_ffn_ratio,
+                c, self.grid.shape, m.planar_dim, m.planar_blocks, m.planar_heads, m.planar_ffn_ratio,
                 build_projector(m, "grd", m.planar_dim),
             )
         self.sat = SatelliteBranch(self.grid.n, build_projector(m, "sat", c))
@@ -110,22 +110,22 @@ class GSFG2(nn.Module):
         return {"appearance": out["appearance"].float(), "radial_feats": radial}
 
     def radial_outputs(self, feats: dict[str, Any], lg) -> dict[str, torch.Tensor]:
-        """Radial head maps and the likelihood ``ell [B, n, n, n_z]`` (zero at invalid queries)."""
+        """Radial head maps and the likelihood ``ell [B, rows, n, n_z]`` (zero at invalid queries)."""
         return self.likelihood(self.radial(feats["radial_feats"], wrap=lg.wrap), lg)
 
     def likelihood(self, r: dict[str, torch.Tensor], lg) -> dict[str, torch.Tensor]:
         """Eq. radial-weight: radial head outputs ``r`` sampled at ``pi(q)`` -> ``ell``."""
         maps = torch.cat([torch.sigmoid(r["surface_logit"]), r["radial_probs"]], dim=1)
-        sampled = self.lifter.lift(maps, lg)  # [B, 1 + R, n, n, n_z]
-        b, n, n_z = sampled.shape[0], self.grid.n, self.grid.n_z
+        sampled = self.lifter.lift(maps, lg)  # [B, 1 + R, rows, n, n_z]
+        b, n_z = sampled.shape[0], self.grid.n_z
         flat = sampled.reshape(b, sampled.shape[1], -1)
         ell = radial_likelihood(flat[:, 0], flat[:, 1:], self.lifter.radius.reshape(-1), self.radial_max_m)
         out = {k: r[k] for k in RADIAL_KEYS}
-        out["likelihood"] = ell.reshape(b, n, n, n_z)
+        out["likelihood"] = ell.reshape(b, *self.grid.shape, n_z)
         return out
 
     def ground_bev(self, feats: dict[str, Any], batch: dict) -> dict[str, torch.Tensor]:
-        """The lifting (``model.lifting``): ``bev [B, C, n, n]``, ``weights``, ``valid_grd`` (+ radial)."""
+        """The lifting (``model.lifting``): ``bev [B, C, rows, n]``, ``weights``, ``valid_grd`` (+ radial)."""
         feat = feats["appearance"]
         lg = self.lifter.grid_for(batch, tuple(feat.shape[-2:]), feat.shape[0])
         out = self.radial_outputs(feats, lg) if self.radial is not None else {}

@@ -35,8 +35,8 @@ CHUNK_BUDGET = 64 * 2**20  # float32 elements of F_3D per chunk in auto mode (25
 class LiftGrid:
     """Where every query samples the (prepared) feature map."""
 
-    grid: torch.Tensor  # [B, n*n, n_z, 2] grid_sample coordinates, float32
-    valid: torch.Tensor  # [B, n, n, n_z] bool: the query projects into the image
+    grid: torch.Tensor  # [B, rows*n, n_z, 2] grid_sample coordinates, float32
+    valid: torch.Tensor  # [B, rows, n, n_z] bool: the query projects into the image
     wrap: bool  # panorama: pad the map circularly by one column before sampling
 
 
@@ -60,9 +60,9 @@ class Lifter(nn.Module):
         self.bev = grid
         self.chunk = int(chunk)
         self.use_checkpoint = bool(use_checkpoint)
-        q = grid.queries()  # [n, n, n_z, 3] ground frame, metres
+        q = grid.queries()  # [rows, n, n_z, 3] ground frame, metres
         self.register_buffer("queries", q, persistent=False)
-        self.register_buffer("radius", q.norm(dim=-1), persistent=False)  # [n, n, n_z]
+        self.register_buffer("radius", q.norm(dim=-1), persistent=False)  # [rows, n, n_z]
         self._pano_cache: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
 
     # ---------------------------------------------------------------- grids
@@ -75,11 +75,11 @@ class Lifter(nn.Module):
     def _pano_grid(self, feat_hw: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
         key = (feat_hw, self.queries.device)
         if key not in self._pano_cache:
-            n, n_z = self.bev.n, self.bev.n_z
+            cells, n_z = self.bev.cells, self.bev.n_z
             uv, valid = EquirectCamera.project(self.queries.float())
             w = feat_hw[1]
             u = wrap_u(uv[..., 0]) * w / (w + 2)  # onto the map padded by one column each side
-            grid = torch.stack([u, uv[..., 1]], dim=-1).reshape(1, n * n, n_z, 2)
+            grid = torch.stack([u, uv[..., 1]], dim=-1).reshape(1, cells, n_z, 2)
             self._pano_cache[key] = (grid.contiguous(), valid[None])
         return self._pano_cache[key]
 
@@ -88,20 +88,20 @@ class Lifter(nn.Module):
         if K is None:
             raise ValueError("pinhole batches need batch['K'] [B, 3, 3] (intrinsics at the grd size)")
         img_h, img_w = batch["grd"].shape[-2:]
-        n, n_z = self.bev.n, self.bev.n_z
+        cells, n_z = self.bev.cells, self.bev.n_z
         grids, valids = [], []
         for K_b in K.float():
             cam = PinholeCamera(K_b, int(img_h), int(img_w)).scaled(*feat_hw)
             uv, valid = cam.project(self.queries.float())
             g = torch.where(valid[..., None], cam.to_normalised(uv), torch.full_like(uv, -3.0))
-            grids.append(g.reshape(n * n, n_z, 2))
+            grids.append(g.reshape(cells, n_z, 2))
             valids.append(valid)
         return LiftGrid(torch.stack(grids), torch.stack(valids), False)
 
     @staticmethod
     def reference_px(lg: LiftGrid, feat_hw: tuple[int, int]) -> torch.Tensor:
         """Where each query projects, in pixels ``(x, y)`` of the unpadded ``h x w`` feature map
-        (pixel ``i`` covers ``[i, i + 1)``): ``[B, n*n, n_z, 2]`` (invalid pinhole queries lie far
+        (pixel ``i`` covers ``[i, i + 1)``): ``[B, rows*n, n_z, 2]`` (invalid pinhole queries lie far
         outside the map). Undoes the panorama remap onto the padded map."""
         h, w = feat_hw
         u, v = lg.grid.unbind(-1)
@@ -122,15 +122,15 @@ class Lifter(nn.Module):
         return F.grid_sample(fmap, grid, mode="bilinear", padding_mode=pad, align_corners=False)
 
     def lift(self, feat: torch.Tensor, lg: LiftGrid) -> torch.Tensor:
-        """``F_3D [B, C, n, n, n_z]`` (zero where a query is invalid)."""
+        """``F_3D [B, C, rows, n, n_z]`` (zero where a query is invalid)."""
         out = self.sample(self.prepare(feat, lg), lg.grid, lg.wrap)
         b, c = out.shape[:2]
-        out = out.reshape(b, c, self.bev.n, self.bev.n, self.bev.n_z)
+        out = out.reshape(b, c, *self.bev.shape, self.bev.n_z)
         return out * lg.valid[:, None].to(out.dtype)
 
     def _chunks(self, feat: torch.Tensor) -> list[tuple[int, int]]:
         n_z = self.bev.n_z
-        per_height = feat.shape[0] * feat.shape[1] * self.bev.n**2
+        per_height = feat.shape[0] * feat.shape[1] * self.bev.cells
         size = self.chunk or max(1, CHUNK_BUDGET // per_height)
         return [(k, min(k + size, n_z)) for k in range(0, n_z, size)]
 
@@ -143,13 +143,13 @@ class Lifter(nn.Module):
         return fn(*args)
 
     def weighted_sum(self, feat: torch.Tensor, lg: LiftGrid, w: torch.Tensor) -> torch.Tensor:
-        """Paper eq. height-aggregation: ``F_BEV = sum_k w_ijk F_3D(q_ijk)``: ``[B, C, n, n]``.
+        """Paper eq. height-aggregation: ``F_BEV = sum_k w_ijk F_3D(q_ijk)``: ``[B, C, rows, n]``.
 
-        ``w`` ``[B, n, n, n_z]``; invalid queries contribute nothing whatever their weight.
+        ``w`` ``[B, rows, n, n_z]``; invalid queries contribute nothing whatever their weight.
         """
         fmap = self.prepare(feat, lg)
-        b, n = feat.shape[0], self.bev.n
-        w_flat = (w * lg.valid.to(w.dtype)).reshape(b, n * n, self.bev.n_z)
+        b = feat.shape[0]
+        w_flat = (w * lg.valid.to(w.dtype)).reshape(b, self.bev.cells, self.bev.n_z)
 
         def part(fm: torch.Tensor, g: torch.Tensor, wk: torch.Tensor) -> torch.Tensor:
             return torch.einsum("bcnk,bnk->bcn", self.sample(fm, g, lg.wrap), wk)
@@ -159,10 +159,10 @@ class Lifter(nn.Module):
             self._run(part, fmap, lg.grid[:, :, k0:k1], w_flat[:, :, k0:k1], many=len(chunks) > 1)
             for k0, k1 in chunks
         )
-        return out.reshape(b, -1, n, n)
+        return out.reshape(b, -1, *self.bev.shape)
 
     def map_heights(self, feat: torch.Tensor, lg: LiftGrid, fn: Callable) -> torch.Tensor:
-        """``fn(F_chunk [B, C, N, kc], k0, k1) -> [B, N, kc]`` over height chunks: ``[B, n, n, n_z]``."""
+        """``fn(F_chunk [B, C, N, kc], k0, k1) -> [B, N, kc]`` over height chunks: ``[B, rows, n, n_z]``."""
         fmap = self.prepare(feat, lg)
         outs = []
         chunks = self._chunks(feat)
@@ -172,5 +172,4 @@ class Lifter(nn.Module):
 
             grid = lg.grid[:, :, k0:k1]
             outs.append(self._run(part, fmap, grid, has_params=True, many=len(chunks) > 1))
-        b, n = feat.shape[0], self.bev.n
-        return torch.cat(outs, dim=-1).reshape(b, n, n, self.bev.n_z)
+        return torch.cat(outs, dim=-1).reshape(feat.shape[0], *self.bev.shape, self.bev.n_z)

@@ -37,33 +37,36 @@ class PlanarBlock(nn.Module):
 
 
 class GroundBranch(nn.Module):
-    """``F_BEV [B, C, n, n]`` -> ``Linear(C, dim)`` + learned position embedding -> planar blocks
-    -> LayerNorm -> the descriptor projection ``proj`` -> L2-normalised ``desc_grd [B, D, n, n]``."""
+    """``F_BEV [B, C, rows, cols]`` -> ``Linear(C, dim)`` + learned position embedding -> planar
+    blocks -> LayerNorm -> the descriptor projection ``proj`` -> L2-normalised ``desc_grd [B, D, rows,
+    cols]``; ``shape`` = ``(rows, cols)`` (``BEVGrid.shape``) or ``n`` for ``n x n``."""
 
     def __init__(
-        self, channels: int, n: int, dim: int, blocks: int, heads: int, ffn_ratio: float, proj: nn.Module
+        self, channels: int, shape: int | tuple[int, int], dim: int, blocks: int, heads: int,
+        ffn_ratio: float, proj: nn.Module,
     ) -> None:
         super().__init__()
-        self.n = int(n)
+        self.shape = (int(shape), int(shape)) if isinstance(shape, int) else (int(shape[0]), int(shape[1]))
         self.inp = nn.Linear(channels, dim)
-        self.pos = nn.Parameter(torch.zeros(1, self.n * self.n, dim))  # learned 2-D position embedding
+        cells = self.shape[0] * self.shape[1]
+        self.pos = nn.Parameter(torch.zeros(1, cells, dim))  # learned 2-D position embedding
         nn.init.trunc_normal_(self.pos, std=0.02)
         self.blocks = nn.ModuleList([PlanarBlock(dim, heads, ffn_ratio) for _ in range(blocks)])
         self.norm = nn.LayerNorm(dim)
         self.proj = proj
 
     def forward(self, bev: torch.Tensor, gate: torch.Tensor | None = None) -> torch.Tensor:
-        """``gate [B, n, n]`` (GS-ViewBridge's column mass) multiplies the features before the
+        """``gate [B, rows, cols]`` (GS-ViewBridge's column mass) multiplies the features before the
         planar blocks (after the input projection and position embedding) and after them (after
         the LayerNorm, before the descriptor projection); None: no gating (GS-FG^2)."""
-        b, c, n, _ = bev.shape
-        g = None if gate is None else gate.reshape(b, n * n, 1)
-        x = self.inp(bev.flatten(2).transpose(1, 2)) + self.pos  # [B, n*n, dim]
+        b, c, rows, cols = bev.shape
+        g = None if gate is None else gate.reshape(b, rows * cols, 1)
+        x = self.inp(bev.flatten(2).transpose(1, 2)) + self.pos  # [B, rows*cols, dim]
         x = x if g is None else x * g
         for block in self.blocks:
             x = block(x)
         x = self.norm(x) if g is None else self.norm(x) * g
-        return self.proj(x.transpose(1, 2).reshape(b, -1, n, n))
+        return self.proj(x.transpose(1, 2).reshape(b, -1, rows, cols))
 
 
 class GroundProjection(nn.Module):

@@ -50,9 +50,9 @@ class SimRefiner(nn.Module):
     ``gamma`` a learned scalar (``model.refiner_scale`` at init). Invalid entries read 0.
     """
 
-    def __init__(self, n_grd: int, hidden: int, scale: float) -> None:
+    def __init__(self, n_grd: int | tuple[int, int], hidden: int, scale: float) -> None:
         super().__init__()
-        self.n = int(n_grd)
+        self.shape = (int(n_grd), int(n_grd)) if isinstance(n_grd, int) else (int(n_grd[0]), int(n_grd[1]))
         self.local = nn.Sequential(
             nn.Conv2d(1, hidden, 3, padding=1), nn.GELU(), nn.Conv2d(hidden, 1, 3, padding=1)
         )
@@ -71,11 +71,12 @@ class SimRefiner(nn.Module):
     def forward(self, logits: torch.Tensor, valid_sat: torch.Tensor, valid_grd: torch.Tensor) -> torch.Tensor:
         """``logits [B, Ns, Ng]``, ``valid_sat [B, Ns]``, ``valid_grd [B, Ng]`` -> ``[B, Ns, Ng]``."""
         b, ns, ng = logits.shape
-        if ng != self.n * self.n:
-            raise ValueError(f"SimRefiner: {ng} ground cells, expected {self.n}^2 (model.grid.n)")
+        if ng != self.shape[0] * self.shape[1]:
+            raise ValueError(f"SimRefiner: {ng} ground cells, expected {self.shape[0]} x {self.shape[1]} "
+                             "(model.grid.n, front_only)")
         valid = valid_sat[:, :, None] & valid_grd[:, None, :]
         s = torch.where(valid, logits, torch.zeros_like(logits))
-        local = self.local(s.reshape(b * ns, 1, self.n, self.n)).reshape(b, ns, ng)
+        local = self.local(s.reshape(b * ns, 1, *self.shape)).reshape(b, ns, ng)
         row = self.row(self._stats(s, valid, 2))  # [B, Ns, 1]
         col = self.col(self._stats(s, valid, 1)).transpose(1, 2)  # [B, 1, Ng]
         return logits + self.gamma * (local + row + col)
@@ -154,7 +155,7 @@ class GSViewBridge(GSFG2):
     def _build_back_end(self) -> None:
         m = self.cfg.model
         self.temperature = float(m.temperature)
-        self.refiner = SimRefiner(self.grid.n, int(m.refiner_hidden), float(m.refiner_scale))
+        self.refiner = SimRefiner(self.grid.shape, int(m.refiner_hidden), float(m.refiner_scale))
         self.dustbin_head = AdaptiveDustbin(int(m.descriptor_dim), int(m.dustbin_hidden))
 
     def ground_bev(self, feats: dict[str, Any], batch: dict) -> dict[str, torch.Tensor]:

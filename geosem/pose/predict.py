@@ -75,9 +75,9 @@ def match_context(pred, batch, cfg) -> MatchContext:
     desc_grd = require(pred, "desc_grd", "pred").float()
     b, _, n_sat, _ = desc_sat.shape
     grid = BEVGrid(**cfg.model.grid)
-    if desc_grd.shape[-1] != grid.n or desc_grd.shape[-2] != grid.n:
-        raise ValueError(f"pred['desc_grd'] is {tuple(desc_grd.shape)}; expected [B, D, {grid.n}, {grid.n}] "
-                         "(model.grid.n)")
+    if tuple(desc_grd.shape[-2:]) != grid.shape:
+        raise ValueError(f"pred['desc_grd'] is {tuple(desc_grd.shape)}; "
+                         f"expected [B, D, {grid.rows}, {grid.n}] (model.grid.n, front_only)")
     if "match_logits" in pred:
         logits = pred["match_logits"].float()
     else:

@@ -96,7 +96,7 @@ class Trainer:
         from geosem.geometry import BEVGrid
 
         g = self.cfg.model.grid
-        return BEVGrid(g.n, g.extent, g.n_z, g.z_min, g.z_max)
+        return BEVGrid(g.n, g.extent, g.n_z, g.z_min, g.z_max, bool(g.front_only))
 
     @property
     def unwrapped(self) -> torch.nn.Module:

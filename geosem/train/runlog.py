@@ -143,8 +143,8 @@ def visualise(pred: dict, batch: dict, grid: BEVGrid) -> dict[str, torch.Tensor]
     d_grd = pred["desc_grd"][0].detach().float().cpu()  # [D, n, n]
     d_sat = pred["desc_sat"][0].detach().float().cpu()  # [D, n, n]
     h, w = sat.shape[-2:]
-    c = d_grd.shape[-1] // 2
-    scores = torch.einsum("d,dhw->hw", d_grd[:, c, c], d_sat) / 0.1
+    r, c = grid.metres_to_cell(torch.zeros(2)).round().long().tolist()  # the camera's cell
+    scores = torch.einsum("d,dhw->hw", d_grd[:, r, c], d_sat) / 0.1
     heat = scores.flatten().softmax(0).view_as(scores)
     heat = F.interpolate((heat / heat.max())[None, None], size=(h, w), mode="bilinear")[0, 0]
     overlay = sat * 0.6
