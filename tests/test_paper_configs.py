@@ -28,6 +28,7 @@ PAPER = {
     "kitti_pm10_gs_viewbridge": ("kitti", None, 1.0, GS_VB),
     "kitti_pm10_fg2_dagger": ("kitti", None, 1.0, DAGGER),
 }
+VIGOR_GRID = ("kitti_pm10_fg2_dagger_vigor_grid", "kitti_pm10_gs_fg2_vigor_grid")  # non-paper variants
 
 
 @pytest.mark.parametrize("name", sorted(PAPER))
@@ -40,7 +41,12 @@ def test_paper_config(name):
         mode, geo, sem, hn)
     # shared paper settings (App. B.5): frozen DINOv2 ViT-L/14, 41x41x11, 64 bins, 128-d, 1024 matches
     assert cfg.model.encoder.name == "dinov2" and cfg.model.encoder.channels == 1024
-    assert (cfg.model.grid.n, cfg.model.grid.n_z, cfg.model.grid.extent) == (41, 11, 35.5)
+    g = cfg.model.grid
+    if dataset == "kitti":  # FG^2's KITTI geometry: 99 m, front half-grid, heights +-12.5 m
+        assert (g.n, g.n_z, g.extent, g.z_min, g.z_max, g.front_only) == (41, 11, 49.5, -12.5, 12.5, True)
+    else:  # paper B.6.1: 41 x 41 x 11 over +-35.5 m and [-10, 10] m
+        assert (g.n, g.n_z, g.extent, g.z_min, g.z_max, g.front_only) == (41, 11, 35.5, -10.0, 10.0, False)
+    assert cfg.model.encoder.input_norm == "fg2_unit"  # FG^2 feeds DINOv2 the [0, 1] image
     assert (cfg.model.radial_bins, cfg.model.descriptor_dim, cfg.model.num_correspondences) == (64, 128, 1024)
     assert cfg.loss.vce_frame == "tile_centre"  # FG^2's base objective (B.6.1)
     assert (cfg.train.global_batch, cfg.train.lr, cfg.train.weight_decay, cfg.run.seed) == (24, 1e-4, 0.0, 0)
@@ -53,6 +59,9 @@ def test_paper_config(name):
         noise = (cfg.data.shift_range_m, cfg.data.rot_range_deg, cfg.data.kitti_tile)
         assert noise == (20.0, 10.0, "heading_up")
         assert all(s % 14 == 0 for s in list(cfg.data.grd_size) + list(cfg.data.sat_size))
+        # FG^2's KITTI input size and epochs (config.ini [KITTI], kitti_train_test.py)
+        assert (list(cfg.data.grd_size), list(cfg.data.sat_size), cfg.train.epochs) == (
+            [364, 1232], [504, 504], 100)
     else:
         assert cfg.data.orientation == "unknown" and cfg.train.epochs == 25
     if dataset == "dressd":
@@ -87,3 +96,13 @@ def test_paper_gs_denseflow_configs(area):
     assert (m.grid.n, m.grid.n_z, m.denseflow.feat_dim, m.semantic_hidden) == (64, 11, 256, 64)
     assert cfg.loss.geometry and cfg.loss.semantic and cfg.loss.hard_negative
     assert (cfg.loss.lambda_g, cfg.loss.lambda_s, cfg.loss.lambda_h) == (1.0, 1.0, 1.0)
+
+
+@pytest.mark.parametrize("name", VIGOR_GRID)
+def test_kitti_vigor_grid_variants_keep_geosems_former_setting(name):
+    """The non-paper KITTI variants: the VIGOR grid, 378 x 1246 and 25 epochs, otherwise the paper config."""
+    cfg, paper = load_config(name), load_config(name.replace("_vigor_grid", ""))
+    g = cfg.model.grid
+    assert (g.n, g.extent, g.z_min, g.z_max, g.front_only) == (41, 35.5, -10.0, 10.0, False)
+    assert (list(cfg.data.grd_size), cfg.train.epochs) == ([378, 1246], 25)
+    assert cfg.model.lifting == paper.model.lifting and cfg.loss == paper.loss
