@@ -63,3 +63,16 @@ def test_a_front_camera_sees_only_the_front_half_of_a_full_grid():
     assert valid_front.sum() == valid_full.sum() > 0
     assert valid_front[0].any(-1)[20]  # straight ahead, 49.5 m: seen
     assert not valid_front[-1].any()  # the camera row (y = 0): Z = 0, not in front of the camera
+
+
+def test_front_grid_visible_columns_beyond_the_radial_range():
+    """docs/model.md (issue 25): a KITTI camera sees 361 of the 861 columns; 61 % of those have
+    every visible query beyond GS-FG^2's 35 m radial range (so ell = 0 there)."""
+    fx, cx, cy = 721.5377 * 1232 / 1242, 609.5593 * 1232 / 1242, 172.854 * 364 / 375
+    K = torch.tensor([[fx, 0.0, cx], [0.0, 721.5377 * 364 / 375, cy], [0.0, 0.0, 1.0]])
+    q = KITTI.queries()
+    _, valid = PinholeCamera(K, 364, 1232).project(q)
+    seen = valid.any(-1)
+    far = ((q.norm(dim=-1) > 35.0) | ~valid).all(-1)
+    assert int(seen.sum()) == 361
+    assert float(far[seen].float().mean()) == pytest.approx(0.61, abs=0.01)
