@@ -72,7 +72,8 @@ def test_every_fg2_config_loads_with_its_variant_settings():
         mode, geo, sem, hn = VARIANTS[variant]
         assert (cfg.model.height_mode, cfg.loss.geometry, cfg.loss.semantic, cfg.loss.hard_negative) == (
             mode, geo, sem, hn), path
-        assert cfg.loss.beta == 100.0 and cfg.train.lr == 1e-4 and cfg.train.weight_decay == 0.0
+        beta = 1.0 if cfg.data.dataset == "kitti" else 100.0  # KITTI: orientation known up to +-10 deg
+        assert cfg.loss.beta == beta and cfg.train.lr == 1e-4 and cfg.train.weight_decay == 0.0
         assert cfg.data.area == "cross" and cfg.data.orientation == "unknown" and cfg.run.seed == 0
         if path.endswith(f"vigor_cross_unknown_{variant}.yaml"):
             assert cfg.model.encoder.name == "dinov2" and cfg.model.encoder.channels == 1024
