@@ -13,9 +13,9 @@ Cases (each in its own process so that its peak RSS is its own):
 - ``cpu_viewbridge`` / ``cpu_gs_viewbridge``: ``synth_viewbridge.yaml`` / ``synth_gs_viewbridge.yaml``
   (the same CPU sizes; ViewBridge with one 64-wide cross-attention block).
 - ``paper_viewbridge`` / ``paper_gs_viewbridge``: ``vigor_cross_unknown_viewbridge.yaml`` /
-  ``vigor_cross_unknown_gs_viewbridge.yaml`` at the paper dimensions below: ViewBridge (our
-  reconstruction: one 1024-wide deformable cross-attention block, the Surface Model, six planar
-  blocks) and GS-ViewBridge (single sampling with ``w = v ell``, six planar blocks); both with the
+  ``vigor_cross_unknown_gs_viewbridge.yaml`` at the paper dimensions below: ViewBridge (a
+  reconstruction, not ViewBridge's code: FG^2's six 1024-wide deformable cross-attention blocks,
+  the Surface Model, six planar blocks) and GS-ViewBridge (single sampling with ``w = v ell``, six planar blocks); both with the
   SimRefiner and the adaptive dustbin (stage ``SimRefiner + adaptive dustbin``) and the mass- /
   visibility-gated planar blocks.
 - ``paper`` / ``paper_dagger``: ``configs/vigor_cross_unknown_gs_fg2.yaml`` /
