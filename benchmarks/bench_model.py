@@ -15,9 +15,9 @@ Cases (each in its own process so that its peak RSS is its own):
 - ``paper_viewbridge`` / ``paper_gs_viewbridge``: ``vigor_cross_unknown_viewbridge.yaml`` /
   ``vigor_cross_unknown_gs_viewbridge.yaml`` at the paper dimensions below: ViewBridge (a
   reconstruction, not ViewBridge's code: FG^2's six 1024-wide deformable cross-attention blocks,
-  the Surface Model, six planar blocks) and GS-ViewBridge (single sampling with ``w = v ell``, six planar blocks); both with the
-  SimRefiner and the adaptive dustbin (stage ``SimRefiner + adaptive dustbin``) and the mass- /
-  visibility-gated planar blocks.
+  the Surface Model, six planar blocks) and GS-ViewBridge (single sampling with ``w = v ell``,
+  six planar blocks); both with the SimRefiner and the adaptive dustbin (stage ``SimRefiner +
+  adaptive dustbin``) and the mass- / visibility-gated planar blocks.
 - ``paper`` / ``paper_dagger``: ``configs/vigor_cross_unknown_gs_fg2.yaml`` /
   ``vigor_cross_unknown_fg2_dagger.yaml`` dimensions: 1024 channels, 41x41x11 grid, ground map
   51x102 (714x1428 input), satellite 45x45 (630), FG^2's descriptor projection, 1024

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from geosem.config import load_config
-from geosem.models.registry import build_model
+from geosem.models.build import build_model
 from geosem.models.testing import TINY_SIZES, random_batch, random_targets, tiny_config
 
 pytestmark = pytest.mark.usefixtures("one_thread")
