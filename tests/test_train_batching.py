@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from geosem.train.batching import EvalSampler, TrainSampler, resolve_batch
+from geosem.train.batching import EvalSampler, TrainSampler, resolve_batch, valid_per_device
 
 
 def test_decomposition_derives_accumulation():
@@ -13,11 +13,33 @@ def test_decomposition_derives_accumulation():
     assert "24 = 3 per device x 2 process(es) x 4" in plan.describe()
 
 
-def test_decomposition_errors_name_the_numbers():
-    with pytest.raises(ValueError, match=r"global_batch=24 is not a multiple of .*per_device_batch=5 x 2"):
-        resolve_batch(24, 5, 2)
-    with pytest.raises(ValueError, match=r"global_batch=24 is not divisible by the 5 processes"):
-        resolve_batch(24, 0, 5)
+def test_uneven_shards_split_the_global_batch_exactly():
+    sixteen = resolve_batch(24, 0, 16)
+    assert [sixteen.shard(r) for r in range(16)] == [2] * 8 + [1] * 8 and sixteen.accumulation == 1
+    five = resolve_batch(24, 0, 5)
+    assert [five.shard(r) for r in range(5)] == [5, 5, 5, 5, 4]
+    assert [five.offset(r) for r in range(5)] == [0, 5, 10, 15, 20]
+    assert "5 per device on 4 and 4 on 1 of the 5 process(es)" in five.describe()
+    for w in range(1, 25):  # every world size up to the global batch
+        plan = resolve_batch(24, 0, w)
+        assert sum(plan.shard(r) for r in range(w)) == 24 and min(plan.shard(r) for r in range(w)) >= 1
+
+
+def test_per_device_batch_caps_the_shard_and_adds_accumulation():
+    plan = resolve_batch(24, 5, 2)  # 3 micro-steps of 8: 4 + 4 per process
+    assert (plan.per_device, plan.accumulation, plan.micro_batch) == (4, 3, 8)
+    plan = resolve_batch(24, 2, 5)  # 1 x 24 and 2 x 12 exceed 2 per process; 3 micro-steps of 8 fit
+    assert plan.accumulation == 3 and [plan.shard(r) for r in range(5)] == [2, 2, 2, 1, 1]
+
+
+def test_impossible_splits_list_the_valid_choices():
+    with pytest.raises(ValueError, match=r"global_batch=24 cannot be split over 32 processes.*at most 24 "
+                                         r"processes.*at least 32"):
+        resolve_batch(24, 0, 32)
+    with pytest.raises(ValueError, match=r"per_device_batch=1 cannot split train.global_batch=24 over 16 "
+                                         r"processes.*valid: 0 \(automatic, no accumulation\) or 2\.\.24"):
+        resolve_batch(24, 1, 16)
+    assert valid_per_device(24, 16) == list(range(2, 25))
 
 
 def _indices(n, plan, rank, epoch=0, start=0):
@@ -35,6 +57,18 @@ def test_shards_are_disjoint_and_union_matches_one_process():
     for step in range(6):  # every step uses the same 8 samples whatever the decomposition
         per_rank = [set(t[step * 4:(step + 1) * 4]) for t in two]
         assert per_rank[0] | per_rank[1] == set(one[step * 8:(step + 1) * 8])
+
+
+@pytest.mark.parametrize("world", [2, 3, 5, 7])
+def test_uneven_shards_cover_each_step_once(world):
+    n, g = 60, 12
+    one = _indices(n, resolve_batch(g, 0, 1), 0)
+    plan = resolve_batch(g, 0, world)
+    shards = [_indices(n, plan, r) for r in range(world)]
+    assert [len(s) for s in shards] == [5 * plan.shard(r) for r in range(world)]
+    for step in range(n // g):
+        got = [x for r, s in enumerate(shards) for x in s[step * plan.shard(r):(step + 1) * plan.shard(r)]]
+        assert got == one[step * g:(step + 1) * g]  # in order: rank r holds the r-th chunk
 
 
 def test_epochs_reshuffle_and_resume_position():

@@ -111,9 +111,23 @@ def test_resume_with_other_config_is_refused(tmp_path):
     check_resume_config(saved, toy_config("train.lr=0.001", "train.log_every=7"), tmp_path)
 
 
-def test_global_batch_that_cannot_divide_is_refused(tmp_path):
-    with pytest.raises(ValueError, match=r"global_batch=4 is not a multiple of .*per_device_batch=3"):
-        make_trainer(tmp_path, "train.per_device_batch=3")
+def test_world_size_that_cannot_split_is_refused_before_any_write(tmp_path, monkeypatch, capsys):
+    """WORLD_SIZE=5 at global batch 4: refused before the lock, the process group and any file."""
+    from _train_toy import TOY
+
+    from geosem.cli import main
+
+    monkeypatch.setenv("WORLD_SIZE", "5")
+    monkeypatch.setenv("RANK", "0")
+    run = tmp_path / "run"
+    assert main(["train", "--config", "tiny", "--run-dir", str(run), *TOY]) == 2
+    err = capsys.readouterr().err
+    assert "train.global_batch=4 cannot be split over 5 processes" in err and "at most 4 processes" in err
+    assert not run.exists()
+
+
+def test_per_device_batch_is_a_cap(tmp_path):
+    assert make_trainer(tmp_path, "train.per_device_batch=3").plan.accumulation == 2  # 2 x 2 <= 3
 
 
 def test_accumulation_matches_one_big_batch(tmp_path):

@@ -69,6 +69,12 @@ def pooled_ratio(num: torch.Tensor, den: torch.Tensor, floor: float = 1.0) -> to
     return gb.world * num / gb.total(den).clamp_min(floor)
 
 
+def sample_mean(x: torch.Tensor) -> torch.Tensor:
+    """Mean of the per-sample values ``x [B]`` over the global batch: a pooled ratio whose count
+    is the number of samples, so shards of different sizes weigh each sample the same."""
+    return pooled_ratio(x.sum(), torch.tensor(float(x.shape[0]), device=x.device))
+
+
 def summed(x: torch.Tensor) -> torch.Tensor:
     """``x`` summed over the processes **with** its gradient (a differentiable all-reduce, as
     ``GlobalBatchNorm2d``'s): for statistics of the global batch that the loss differentiates

@@ -27,6 +27,20 @@ def bind_run_device(cfg, log: logging.Logger | None = None):
     return dev
 
 
+def start_processes(cfg, log: logging.Logger | None = None, quiet: bool = False):
+    """Deterministic mode (before the process group: HCCL reads it then), the bound device and
+    accelerate's process group; ``(device, processes)``. Safe to call again (the trainer does)."""
+    import torch.distributed as dist
+    from accelerate import PartialState
+
+    from devices import accelerate_cpu_flag, bind_device, set_deterministic
+
+    if cfg.run.deterministic and not (dist.is_available() and dist.is_initialized()):
+        set_deterministic(True)
+    dev = bind_device(str(cfg.run.device)) if quiet else bind_run_device(cfg, log)
+    return dev, PartialState(cpu=accelerate_cpu_flag(dev)).num_processes
+
+
 def make_accelerator(dev, **kwargs):
     """``accelerate.Accelerator`` on the bound device ``dev``; DeviceUnavailable when it came up elsewhere."""
     from accelerate import Accelerator
@@ -137,7 +151,7 @@ def train_loader(cfg, dataset: EpochSeeded, plan: BatchPlan, rank: int) -> torch
     sampler = TrainSampler(len(dataset), plan, rank, cfg.run.seed)
     workers = int(cfg.data.num_workers)
     return torch.utils.data.DataLoader(
-        dataset, batch_size=plan.per_device, sampler=sampler, collate_fn=collate_fn(cfg),
+        dataset, batch_size=plan.shard(rank), sampler=sampler, collate_fn=collate_fn(cfg),
         num_workers=workers, worker_init_fn=_worker_init(workers),
         persistent_workers=False, drop_last=False, generator=torch.Generator())
 

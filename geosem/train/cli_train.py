@@ -51,11 +51,14 @@ def resolve_resume(run_dir: Path, resume: str | None, need_rng: bool = False
 
 def check_writable(run_dir: Path) -> None:
     """Pre-flight: create, fsync and remove a probe file in the run dir and in ``checkpoints/``,
-    so an unwritable folder stops the run before step 1 rather than at its first save."""
+    so an unwritable folder stops the run before step 1 rather than at its first save. Every
+    process runs it; the probe is named ``<host>-<pid>-<rank>``."""
     import os
 
+    from geosem.train.ranks import host_tag
+
     for folder in (run_dir, run_dir / "checkpoints"):
-        probe = folder / f".write_probe-{os.getpid()}"
+        probe = folder / f".write_probe-{host_tag()}"  # <host>-<pid>-<rank>: unique across nodes
         try:
             folder.mkdir(parents=True, exist_ok=True)
             fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
@@ -189,12 +192,23 @@ def _ensure_teacher_like(cfg) -> None:
                                 "them first (geosem synth ... --teacher-like) before a multi-process launch")
 
 
+def check_world_size(cfg) -> None:
+    """The global batch splits over this launch's processes (ValueError listing the valid
+    choices); run before the lock and before anything is written."""
+    from devices import dist_env
+    from geosem.train.batching import resolve_batch
+
+    resolve_batch(int(cfg.train.global_batch), int(cfg.train.per_device_batch), dist_env().world_size)
+
+
 def train_main(cfg, run_dir: Path, resume: str | None, stop_at_step: int = 0, extend: bool = False) -> int:
-    """Lock the run dir, pick and check the checkpoint, and only then write into the run dir."""
+    """Check the world size, lock the run dir, pick and check the checkpoint (on rank 0, shared
+    with the others), and only then write into the run dir."""
     from devices import dist_env, resolve_device
     from geosem.train.runlock import RunLock
 
     resolve_device(str(cfg.run.device))  # fail fast (DeviceUnavailable) before the lock and the data
+    check_world_size(cfg)
     run_dir = Path(run_dir)
     lock = None
     if dist_env().is_main:
@@ -210,21 +224,35 @@ def train_main(cfg, run_dir: Path, resume: str | None, stop_at_step: int = 0, ex
             lock.release()
 
 
-def _train_locked(cfg, run_dir: Path, resume, stop_at_step: int, extend: bool, lock) -> int:
-    from devices import dist_env
-    from geosem.config import save_resolved
-    from geosem.train.fit import fit
-    from geosem.train.loop import Trainer
-    from geosem.train.runlock import describe
-    from geosem.train.runlog import LOG, setup_text_log, write_environment
-
-    is_main = dist_env().is_main
-    setup_text_log(run_dir, is_main, to_file=False)  # nothing is written into the run dir yet
+def _choose_checkpoint(cfg, run_dir: Path, resume, extend: bool, lock):
+    """Rank 0: clean leftovers, choose the checkpoint, check its config, set damaged newer ones
+    aside; ``(checkpoint, cleaned, skipped, moved, extended)``, shared with every rank."""
     cleaned = _clean_leftovers(run_dir) if lock is not None else []  # before choosing a checkpoint
     ckpt, skipped = resolve_resume(run_dir, resume, need_rng=bool(cfg.run.deterministic))
     extended = _check_resumed_config(ckpt, cfg, extend) if ckpt is not None else []
     check_writable(run_dir)
     moved = _set_aside_newer(run_dir, ckpt) if skipped and lock is not None else []
+    return ckpt, cleaned, skipped, moved, extended
+
+
+def _train_locked(cfg, run_dir: Path, resume, stop_at_step: int, extend: bool, lock) -> int:
+    from devices import dist_env
+    from geosem.config import save_resolved
+    from geosem.train.build import start_processes
+    from geosem.train.fit import fit
+    from geosem.train.loop import Trainer
+    from geosem.train.ranks import check_shared_dir, on_main
+    from geosem.train.runlock import describe
+    from geosem.train.runlog import LOG, setup_text_log, write_environment
+
+    is_main = dist_env().is_main
+    setup_text_log(run_dir, is_main, to_file=False)  # nothing is written into the run dir yet
+    start_processes(cfg, quiet=True)  # the process group, so that rank 0 decides for all
+    ckpt, cleaned, skipped, moved, extended = on_main(
+        lambda: _choose_checkpoint(cfg, run_dir, resume, extend, lock))
+    if not is_main:
+        check_writable(run_dir)
+    check_shared_dir(run_dir)
     if is_main:
         save_resolved(cfg, run_dir)
         write_environment(run_dir, str(cfg.run.device))

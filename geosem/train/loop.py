@@ -42,24 +42,22 @@ class Trainer:
 
     # ---- build ----------------------------------------------------------------------------
     def _setup(self, model) -> None:
-        from accelerate import PartialState
-
-        from devices import accelerate_cpu_flag, seed_everything, set_deterministic
+        from devices import seed_everything
 
         cfg = self.cfg
-        if cfg.run.deterministic:
-            set_deterministic(True)
-        self.device = build.bind_run_device(cfg, LOG)
-        processes = PartialState(cpu=accelerate_cpu_flag(self.device)).num_processes
+        self.device, processes = build.start_processes(cfg, LOG)
         self.plan = resolve_batch(cfg.train.global_batch, cfg.train.per_device_batch, processes)
         acc = build.make_accelerator(self.device, mixed_precision="no",
                                      gradient_accumulation_steps=self.plan.accumulation)
         self.acc = acc
         ds_plugin = getattr(acc.state, "deepspeed_plugin", None)
         if ds_plugin is not None:  # the loaders are not prepared: fill DeepSpeed's "auto" sizes
-            ds_plugin.deepspeed_config["train_micro_batch_size_per_gpu"] = self.plan.per_device
+            # DeepSpeed checks micro x accumulation x world == train_batch_size, which an uneven
+            # split breaks; its sizes only enter its logs (the loop draws and scales the batches)
+            micro = self.plan.shard(acc.process_index)
+            ds_plugin.deepspeed_config["train_micro_batch_size_per_gpu"] = micro
             ds_plugin.deepspeed_config["gradient_accumulation_steps"] = self.plan.accumulation
-            ds_plugin.deepspeed_config["train_batch_size"] = self.plan.global_batch
+            ds_plugin.deepspeed_config["train_batch_size"] = micro * self.plan.accumulation * processes
         seed_everything(int(cfg.run.seed))
         model = model if model is not None else build.build_model(cfg)
         self.train_set = build.EpochSeeded(build.build_dataset(cfg, "train"), cfg.run.seed)
@@ -112,6 +110,9 @@ class Trainer:
         self.optimizer.optimizer.load_state_dict(ck["optimizer"])
         self.state = RunState.from_dict(ck["trainer"])
         self.state.last_checkpoint = str(path)
+        from geosem.train.ranks import assert_same
+
+        assert_same("the resumed checkpoint and step", (str(path), self.state.global_step))
         self.scheduler.load_state_dict(self.state.scheduler)
         if self.state.processes != self.plan.processes:
             LOG.warning("resuming a %d-process run on %d processes: data order is kept, RNG streams are not",

@@ -108,8 +108,10 @@ class ToyModel(nn.Module):
         xy = self._xy(pred)
         yaw = torch.deg2rad(batch["gt_yaw_deg"].float())
         target_cs = torch.stack([torch.cos(yaw), torch.sin(yaw)], -1)
-        pos = (xy - batch["gt_xy_m"].float()).norm(dim=-1).mean()
-        ori = ((pred["yaw_cs"] - target_cs) ** 2).sum(-1).mean()
+        from geosem.losses.reduce import sample_mean  # global-batch means, as the real objective's
+
+        pos = sample_mean((xy - batch["gt_xy_m"].float()).norm(dim=-1))
+        ori = sample_mean(((pred["yaw_cs"] - target_cs) ** 2).sum(-1))
         return {"pos": pos, "yaw": ori, "total": pos + ori}
 
     def predict_pose(self, pred: dict, batch: dict, ransac: bool = False, generator=None):
