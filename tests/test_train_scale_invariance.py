@@ -16,17 +16,12 @@ to about ``lr`` each (bias-corrected Adam at 4 steps: <= 1.01 lr); each run move
 """
 
 import json
-import os
-import socket
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
-from safetensors.torch import load_file
+from dist_helpers import ROOT, final_weights, train
 
-ROOT = Path(__file__).resolve().parents[1]
 STEPS, LR = 4, 1.0e-4
 ARGS = [f"train.max_steps={STEPS}", "train.val_every=-1", "train.image_every=0", "train.ckpt_every=0",
         "train.log_every=1", "run.deterministic=true", f"train.lr={LR}",
@@ -36,30 +31,14 @@ FG2 = ["model.projector=fg2", "model.proj_dims=[16]", "model.proj_attn_layers=1"
 DENSEFLOW = ["model.backend=denseflow", *(f"model.denseflow.{k}" for k in (
     "widths=[8,8,16,16]", "feat_dim=16", "hidden_dim=16", "context_dim=8", "corr_levels=2", "corr_radius=2",
     "iters=2", "refine_blocks=1", "norm=global_batch", "pose_start=0"))]
-ENV = {**os.environ, "OMP_NUM_THREADS": "1", "ACCELERATE_USE_CPU": "1",
-       "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _train(run_dir: Path, *extra: str, processes: int = 1) -> Path:
-    train = ["-m", "geosem", "train", "--config", "tiny", "--run-dir", str(run_dir), *ARGS, *extra]
-    if processes == 1:
-        cmd = [sys.executable, *train]
-    else:
-        cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(processes),
-               "--master_addr", "127.0.0.1", "--master_port", str(_free_port()), *train]
-    res = subprocess.run(cmd, env=ENV, cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
-    return run_dir
+    return train(run_dir, "tiny", *ARGS, *extra, processes=processes)
 
 
 def _weights(run_dir: Path) -> dict[str, torch.Tensor]:
-    return load_file(str(run_dir / "checkpoints" / f"step_{STEPS:08d}" / "model.safetensors"))
+    return final_weights(run_dir, STEPS)
 
 
 @pytest.fixture(scope="module")

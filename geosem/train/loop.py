@@ -19,7 +19,7 @@ from geosem.train import build
 from geosem.train.batching import resolve_batch
 from geosem.train.checkpoint import CheckpointWriter, load_model_weights, restore_rng
 from geosem.train.evaluate import VizCollector, predict_modes, to_device
-from geosem.train.runlog import LOG, TBLogger
+from geosem.train.runlog import LOG, RANK_LOCAL, TBLogger
 from geosem.train.state import RunState, check_resume_config, config_yaml
 
 STOP_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
@@ -39,6 +39,13 @@ class Trainer:
         if resume is not None:
             self._resume(resume)
         self.loss_history: list[float] = []  # global total loss of every step (tests, bench)
+        self.last_grad_norm: torch.Tensor | None = None  # of the last applied step (the clip's)
+        self.last_val: dict[str, float] = {}
+        self.flops_per_sample: float | None = None  # counted at the session's first step
+        from geosem.train.perf import peak_tflops
+
+        self.peak_tflops, self.peak_source = peak_tflops(torch.device(self.acc.device),
+                                                         str(cfg.train.mixed_precision) == "bf16")
 
     # ---- build ----------------------------------------------------------------------------
     def _setup(self, model) -> None:
@@ -132,7 +139,8 @@ class Trainer:
             LOG.warning("%s: continuing with fresh RNG streams, the run will not repeat exactly", why)
             return
         if not ck["rng_is_own"] and self.state.processes == self.plan.processes:
-            LOG.warning("%s has no RNG state of process %d; using process 0's", path, self.acc.process_index)
+            LOG.warning("%s has no RNG state of process %d; using process 0's", path, self.acc.process_index,
+                        extra=RANK_LOCAL)
         restore_rng(ck["rng"])
 
     # ---- signals --------------------------------------------------------------------------
@@ -168,6 +176,30 @@ class Trainer:
             self.acc.backward(losses["total"])
         self._last = ({k: v.detach() if torch.is_tensor(v) else v for k, v in pred.items()}, batch)
         return {k: v.detach().float() for k, v in losses.items()}
+
+    def _counted_micro_step(self, batch: dict) -> dict[str, torch.Tensor]:
+        """:meth:`_micro_step`; the session's first one also counts its FLOPs (forward + backward;
+        the counter only watches the ops, the numbers are the same)."""
+        if self.flops_per_sample is not None:
+            return self._micro_step(batch)
+        from geosem.train.perf import count_flops
+
+        out, flops = count_flops(lambda: self._micro_step(batch))
+        self.flops_per_sample = flops / max(1, self.plan.shard(self.acc.process_index))
+        return out
+
+    def _grad_norm_and_clip(self) -> torch.Tensor | None:
+        """The global gradient norm (a device tensor, read at the next log), clipped to
+        ``train.grad_clip`` when it is > 0; None where the gradients are not held here."""
+        clip = float(self.cfg.train.grad_clip)
+        if clip > 0:
+            norm = self.acc.clip_grad_norm_(self.model.parameters(), clip)
+        else:  # the gradients are already all-reduced: the local norm is the global one
+            grads = [p.grad for p in self.unwrapped.parameters() if p.grad is not None]
+            norm = torch.nn.utils.get_total_norm(grads) if grads else None
+        if norm is None:
+            return None
+        return norm.detach() if torch.is_tensor(norm) else torch.tensor(float(norm))
 
     def _grads_finite(self) -> torch.Tensor:
         """A 0-d bool tensor on the device (no host sync: :meth:`_agree` reads it with the losses)."""
@@ -206,14 +238,13 @@ class Trainer:
             td = time.perf_counter()
             batch = to_device(next(it), self.acc.device)
             data_s += time.perf_counter() - td
-            for k, v in self._micro_step(batch).items():
+            for k, v in self._counted_micro_step(batch).items():
                 sums[k] = sums.get(k, 0) + v / self.plan.accumulation
         mean, bad, stop = self._agree(sums, self._grads_finite())
         if bad:
             self.optimizer.zero_grad(set_to_none=True)
         else:
-            if self.cfg.train.grad_clip > 0:
-                self.acc.clip_grad_norm_(self.model.parameters(), self.cfg.train.grad_clip)
+            self.last_grad_norm = self._grad_norm_and_clip()
             self.optimizer.step()
             self.scheduler.step()
             self.optimizer.zero_grad(set_to_none=True)
@@ -252,6 +283,7 @@ class Trainer:
         from geosem.train.metrics import metrics_from_rows
 
         m = metrics_from_rows(rows, kitti=self.cfg.data.dataset == "kitti")
+        self.last_val = {k: float(v) for k, v in m.items()}
         self.tb.scalars({f"val/{k}": v for k, v in m.items() if not math.isnan(v)}, self.state.global_step)
         LOG.info("validation at step %d: mean localisation error %.2f m, median %.2f m, mean yaw error "
                  "%.1f deg (%d samples, %d failed)", self.state.global_step, m["loc_mean_m"],

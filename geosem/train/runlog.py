@@ -37,23 +37,55 @@ class StderrHandler(logging.StreamHandler):
         pass
 
 
+RANK_LOCAL = {"rank_local": True}  # LOG.warning(..., extra=RANK_LOCAL): an event of this rank alone
+DATE_FORMAT = "%Y-%m-%d %H:%M:%S"
+
+
+class _EventFilter(logging.Filter):
+    """On ranks other than 0, stderr gets errors and the warnings marked :data:`RANK_LOCAL` only:
+    every rank logs the events they all agree on (a skipped step, a stop), and rank 0 says them once."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return record.levelno >= logging.ERROR or bool(getattr(record, "rank_local", False))
+
+
+def log_format(rank: int, host: str | None = None) -> logging.Formatter:
+    """``2026-01-02 03:04:05 [rank/host] LEVEL message``."""
+    import socket
+
+    host = (host or socket.gethostname()).split(".")[0]
+    return logging.Formatter(f"%(asctime)s [{rank}/{host}] %(levelname)s %(message)s", DATE_FORMAT)
+
+
 def setup_text_log(run_dir: Path | None, is_main: bool, to_file: bool = True,
                    filename: str = "train.log") -> logging.Logger:
-    """INFO to stderr and ``<run_dir>/<filename>`` on the main process; warnings only elsewhere.
-    ``to_file=False`` (or no ``run_dir``): stderr only (before the resume checks allow writing into
-    the run dir; ``geosem eval``)."""
+    """Every line carries the date and ``[rank/host]``. Rank 0: INFO to stderr and
+    ``<run_dir>/<filename>``; every rank: INFO to its own ``<run_dir>/logs/<stem>_rank<r>.log``;
+    other ranks write to stderr only errors and :data:`RANK_LOCAL` warnings (one line per event,
+    not one per rank). ``to_file=False`` (or no ``run_dir``): stderr only (before the resume
+    checks allow writing into the run dir; ``geosem eval``)."""
+    from devices import dist_env
+
+    rank = dist_env().rank
     LOG.handlers.clear()
     LOG.propagate = False
-    LOG.setLevel(logging.INFO if is_main else logging.WARNING)
-    fmt = logging.Formatter("%(asctime)s %(levelname)s %(message)s", "%H:%M:%S")
+    LOG.setLevel(logging.INFO)
+    fmt = log_format(rank)
     stream = StderrHandler()
     stream.setFormatter(fmt)
+    if not is_main:
+        stream.addFilter(_EventFilter())
     LOG.addHandler(stream)
-    if is_main and to_file and run_dir is not None:
+    if to_file and run_dir is not None:
         Path(run_dir).mkdir(parents=True, exist_ok=True)
-        file = logging.FileHandler(Path(run_dir) / filename)
-        file.setFormatter(fmt)
-        LOG.addHandler(file)
+        files = [Path(run_dir) / "logs" / f"{Path(filename).stem}_rank{rank}.log"]
+        if is_main:
+            files.insert(0, Path(run_dir) / filename)
+        for path in files:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            file = logging.FileHandler(path)
+            file.setFormatter(fmt)
+            LOG.addHandler(file)
     return LOG
 
 
