@@ -42,7 +42,8 @@ def _max_diffs(one: dict[str, torch.Tensor], other: dict[str, torch.Tensor]) -> 
 
 
 def _check(one, other, world):
-    bad = {k: d for k, d in _max_diffs(one, other).items() if d > (KEY_BIAS_TOL if k.endswith("[key]") else TOL)}
+    diffs = _max_diffs(one, other)
+    bad = {k: d for k, d in diffs.items() if d > (KEY_BIAS_TOL if k.endswith("[key]") else TOL)}
     assert not bad, f"{world} processes differ from 1: {bad}"
 
 

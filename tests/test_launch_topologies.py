@@ -19,13 +19,16 @@ ROOT = Path(__file__).resolve().parents[1]
 LAUNCH = ROOT / "launch" / "launch.sh"
 BIN = str(Path(sys.executable).parent)
 CANN = {"ASCEND_TOOLKIT_HOME": "/usr/local/Ascend/ascend-toolkit/latest"}
-SCHEDULER = ("SLURM_", "PET_", "NNODES", "NODE_RANK", "MACHINE_RANK", "MASTER_ADDR", "MASTER_PORT", "WORLD_SIZE",
-             "RANK", "NPROC", "MAX_RESTARTS", "RDZV_BACKEND", "ASCEND_", "HCCL_", "NCCL_", "GLOO_", "PYTORCH_NPU")
+SCHEDULER = ("SLURM_", "PET_", "NNODES", "NODE_RANK", "MACHINE_RANK", "MASTER_ADDR", "MASTER_PORT",
+             "WORLD_SIZE", "RANK", "NPROC", "MAX_RESTARTS", "RDZV_BACKEND", "ASCEND_", "HCCL_", "NCCL_",
+             "GLOO_", "PYTORCH_NPU")
 
 
-def _launch(*args: str, cwd: Path, path: str = "/usr/bin:/bin", **env: str) -> subprocess.CompletedProcess:
+def _launch(*args: str, cwd: Path, path: str = "/usr/bin:/bin", **env: str
+            ) -> subprocess.CompletedProcess:
     full = {k: v for k, v in os.environ.items() if not k.startswith(SCHEDULER)}
-    full.update({"PATH": path, "PYTHONPATH": str(ROOT), "GEOSEM_BIN": BIN, "GEOSEM_NET_IFACES": "eth0", **env})
+    full.update({"PATH": path, "PYTHONPATH": str(ROOT), "GEOSEM_BIN": BIN, "GEOSEM_NET_IFACES": "eth0",
+                 **env})
     return subprocess.run(["bash", str(LAUNCH), *args], capture_output=True, text=True, env=full, cwd=cwd,
                           timeout=120)
 
@@ -64,8 +67,8 @@ def test_npu_nodes_2x8_by_hand(tmp_path):
 def test_npu_nodes_restarts_resume_auto(tmp_path):
     cmd = _dry("npu-nodes", tmp_path, NNODES="2", NODE_RANK="0", MASTER_ADDR="n0", MAX_RESTARTS="3", **CANN)
     assert _opt(cmd, "--max_restarts") == "3" and _opt(cmd, "--resume") == "auto"
-    kept = _dry("npu-nodes", tmp_path, "--resume", "runs/x/checkpoints/step_00000004", NNODES="2", NODE_RANK="0",
-                MASTER_ADDR="n0", MAX_RESTARTS="3", **CANN)
+    kept = _dry("npu-nodes", tmp_path, "--resume", "runs/x/checkpoints/step_00000004", NNODES="2",
+                NODE_RANK="0", MASTER_ADDR="n0", MAX_RESTARTS="3", **CANN)
     assert kept.count("--resume") == 1 and _opt(kept, "--resume").endswith("step_00000004")
 
 
@@ -79,7 +82,8 @@ def test_slurm_maps_nodes_and_master_without_scontrol(tmp_path):
 def test_slurm_master_from_scontrol(tmp_path):
     fake = tmp_path / "bin"
     fake.mkdir()
-    (fake / "scontrol").write_text('#!/bin/sh\n[ "$1 $2" = "show hostnames" ] && printf "head-a\\nhead-b\\n"\n')
+    script = '#!/bin/sh\n[ "$1 $2" = "show hostnames" ] && printf "head-a\\nhead-b\\n"\n'
+    (fake / "scontrol").write_text(script)
     (fake / "scontrol").chmod(0o755)
     cmd = _dry("npu-nodes", tmp_path, path=f"{fake}:/usr/bin:/bin", SLURM_NNODES="2", SLURM_NODEID="0",
                SLURM_JOB_NODELIST="head-[a-b]", **CANN)
@@ -99,7 +103,8 @@ def test_deepspeed_gets_an_absolute_json(tmp_path):
     cmd = _dry("deepspeed", tmp_path, NPROC="4")
     ds = _opt(cmd, "--deepspeed_config_file")
     assert Path(ds).is_absolute() and Path(ds).is_file() and json.loads(Path(ds).read_text())
-    assert _opt(cmd, "--config_file").endswith("accelerate_deepspeed_zero2.yaml") and _opt(cmd, "--num_processes") == "4"
+    assert _opt(cmd, "--config_file").endswith("accelerate_deepspeed_zero2.yaml")
+    assert _opt(cmd, "--num_processes") == "4"
 
 
 def test_cuda(tmp_path):
@@ -124,7 +129,8 @@ def test_run_dir_of_the_config_when_not_given(tmp_path):
 
 @pytest.mark.parametrize(("topology", "env", "message"), [
     ("npu8", {}, "source its set_env.sh"),
-    ("npu-nodes", {"NNODES": "2", "NODE_RANK": "0", "MASTER_ADDR": "m", "GEOSEM_NET_IFACES": "eth0 ib0", **CANN},
+    ("npu-nodes", {"NNODES": "2", "NODE_RANK": "0", "MASTER_ADDR": "m", "GEOSEM_NET_IFACES": "eth0 ib0",
+                   **CANN},
      "several network interfaces (eth0 ib0) and HCCL_SOCKET_IFNAME is not set"),
     ("npu-nodes", {"SLURM_NNODES": "2", "SLURM_NODEID": "0", "SLURM_JOB_NODELIST": "a,b",
                    "SLURM_NTASKS_PER_NODE": "8", **CANN}, "run one task per node"),
@@ -139,8 +145,8 @@ def test_preflight_refusals(tmp_path, topology, env, message):
 
 
 def test_multi_nic_passes_with_the_ifname(tmp_path):
-    cmd = _dry("npu-nodes", tmp_path, NNODES="2", NODE_RANK="0", MASTER_ADDR="m", GEOSEM_NET_IFACES="eth0 ib0",
-               HCCL_SOCKET_IFNAME="ib0", **CANN)
+    cmd = _dry("npu-nodes", tmp_path, NNODES="2", NODE_RANK="0", MASTER_ADDR="m",
+               GEOSEM_NET_IFACES="eth0 ib0", HCCL_SOCKET_IFNAME="ib0", **CANN)
     assert _opt(cmd, "--num_machines") == "2"
 
 

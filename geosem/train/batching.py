@@ -98,7 +98,8 @@ def check_world_size(global_batch: int, processes: int) -> None:
         multiples = ", ".join(str(processes * k) for k in (1, 2, 3))
         raise ValueError(
             f"train.global_batch={global_batch} cannot be split over {processes} processes: every process "
-            f"needs at least one sample of each step; run on at most {global_batch} processes (1..{global_batch}), "
+            f"needs at least one sample of each step; run on at most {global_batch} processes "
+            f"(1..{global_batch}), "
             f"or set train.global_batch to at least {processes} (e.g. {multiples}; the paper's is 24)")
 
 

@@ -150,7 +150,7 @@ def _say_once_why_no_mfu(tr: Trainer, values: dict) -> None:
     elif "perf/mfu_pct" not in values:
         LOG.info("MFU not reported: %s", tr.peak_source)
     else:
-        LOG.info("MFU against %.0f TFLOPS per device (%s); %.3g GFLOPs per sample (forward + backward)",
+        LOG.info("MFU against %.4g TFLOPS per device (%s); %.3g GFLOPs per sample (forward + backward)",
                  tr.peak_tflops, tr.peak_source, tr.flops_per_sample / 1e9)
 
 
