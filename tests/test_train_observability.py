@@ -131,3 +131,16 @@ def test_summary_json_after_a_signal(tmp_path):
     assert fit(tr) == 143
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["exit_reason"] == "signal SIGTERM" and s["exit_code"] == 143 and s["steps"] == 1
+
+
+def test_summary_json_when_the_setup_fails(tmp_path, capsys):
+    """A run that fails after its run dir exists (here: a training split smaller than one global
+    batch) still leaves summary.json with the reason."""
+    from _train_toy import TOY
+
+    from geosem.cli import main
+
+    run = tmp_path / "run"
+    assert main(["train", "--config", "tiny", "--run-dir", str(run), *TOY, "train.global_batch=200"]) == 2
+    s = json.loads((run / "summary.json").read_text())
+    assert s["exit_reason"].startswith("error ValueError: the training split has 96 samples") and s["steps"] == 0

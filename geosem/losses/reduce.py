@@ -15,7 +15,10 @@ around a ratio), so the collectives always match.
 
 **Per-sample draws.** :func:`sample_generators` gives one ``torch.Generator`` per sample seeded
 from ``(run seed, global step, dataset index)``, so a sample's correspondence draws do not
-depend on which process holds it nor on its position in the batch.
+depend on which process holds it nor on its position in the batch. The model's own random ops
+(FG^2's attention dropout, :class:`geosem.models.cross_attention.SampleDropout`) draw the same
+way inside :func:`sample_draws`, which the trainer opens around the forward: the ``k``-th random
+op of a forward draws sample ``b``'s mask from a generator seeded with ``(seed_b, k)``.
 """
 
 from __future__ import annotations
@@ -90,6 +93,41 @@ def pooled_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Mean of ``x`` over the global batch's ``mask`` (0 when empty; masked entries may be non-finite)."""
     m = mask.bool()
     return pooled_ratio(torch.where(m, x, torch.zeros_like(x)).sum(), m.sum())
+
+
+_DRAWS: contextvars.ContextVar[list | None] = contextvars.ContextVar("geosem_draws", default=None)
+
+
+@contextlib.contextmanager
+def sample_draws(seeds: torch.Tensor):
+    """Per-sample seeds ``[B]`` (int64) for the random ops of a model forward (see the module docstring)."""
+    token = _DRAWS.set([[int(s) for s in seeds.reshape(-1).tolist()], 0])
+    try:
+        yield
+    finally:
+        _DRAWS.reset(token)
+
+
+def _mix(seed: int, k: int) -> int:
+    """splitmix64 of ``seed`` and the op counter ``k`` (a stream apart from the loss's draws)."""
+    z = (seed + (k + 1) * 0x9E3779B97F4A7C15 + 0xD0D0) & 0xFFFFFFFFFFFFFFFF
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & 0xFFFFFFFFFFFFFFFF
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & 0xFFFFFFFFFFFFFFFF
+    return (z ^ (z >> 31)) & 0x7FFFFFFFFFFFFFFF
+
+
+def op_generators(batch: int, device) -> list[torch.Generator] | None:
+    """One generator per sample for the next random op of the forward; None outside
+    :func:`sample_draws` (the op then uses torch's global generator)."""
+    state = _DRAWS.get()
+    if state is None:
+        return None
+    seeds, k = state
+    if len(seeds) != batch:
+        raise ValueError(f"a random op of the forward got a batch of {batch} samples, but sample_draws holds "
+                         f"{len(seeds)} seeds (one per sample of the batch)")
+    state[1] = k + 1
+    return sample_generators(torch.tensor([_mix(s, k) for s in seeds], dtype=torch.int64), device)
 
 
 def sample_generators(seeds: torch.Tensor, device) -> list[torch.Generator]:

@@ -94,6 +94,26 @@ class HeightCrossAttention(nn.Module):
         return agg @ w_o.t() + b_o * w.sum(-1, keepdim=True), w
 
 
+class SampleDropout(nn.Dropout):
+    """Dropout whose mask of sample ``b`` is drawn from that sample's own generator inside
+    :func:`geosem.losses.reduce.sample_draws` (the trainer keys it by run seed, step and dataset
+    index), so a sample drops the same units on any number of processes and at any position in
+    the batch; elsewhere (evaluation mode aside) it is ``nn.Dropout``."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        from geosem.losses.reduce import op_generators
+
+        if not self.training or self.p == 0:
+            return x
+        gens = op_generators(x.shape[0], x.device)
+        if gens is None:
+            return super().forward(x)
+        if self.p >= 1:
+            return torch.zeros_like(x)
+        keep = torch.stack([torch.rand(x.shape[1:], generator=g, device=x.device) >= self.p for g in gens])
+        return x * keep.to(x.dtype) / (1.0 - self.p)
+
+
 class FG2Block(nn.Module):
     """Self-attention over the BEV, cross-attention over the heights, FFN; post-norm."""
 
@@ -105,7 +125,7 @@ class FG2Block(nn.Module):
         self.norm2 = nn.LayerNorm(dim)
         self.ffn = nn.Sequential(nn.Linear(dim, ffn_hidden), nn.ReLU(), nn.Linear(ffn_hidden, dim))
         self.norm3 = nn.LayerNorm(dim)
-        self.drop = nn.Dropout(dropout)
+        self.drop = SampleDropout(dropout)
 
     def forward(
         self, x: torch.Tensor, bev_ref: torch.Tensor, n: int, ctx: CrossContext

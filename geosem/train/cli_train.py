@@ -269,9 +269,16 @@ def _train_locked(cfg, run_dir: Path, resume, stop_at_step: int, extend: bool, l
         LOG.warning("--extend: the run goes on past its planned end: %s", change)
     if resume == "auto" and ckpt is None:
         LOG.info("--resume auto: no checkpoint in %s, starting from scratch", run_dir)
-    ensure_synthetic(cfg)
-    ensure_encoder(cfg)
-    trainer = Trainer(cfg, run_dir, resume=ckpt, stop_at_step=stop_at_step, extend=extend)
+    try:
+        ensure_synthetic(cfg)
+        ensure_encoder(cfg)
+        trainer = Trainer(cfg, run_dir, resume=ckpt, stop_at_step=stop_at_step, extend=extend)
+    except BaseException as e:  # the run dir exists: say why it ended there too (fit does after this)
+        if is_main:
+            from geosem.train.perf import RunStats, write_summary
+
+            write_summary(run_dir / "summary.json", None, RunStats(), f"error {type(e).__name__}: {e}", 1)
+        raise
     LOG.info("run directory %s (TensorBoard: tensorboard --logdir %s)", run_dir, run_dir / "tb")
     return fit(trainer)
 

@@ -8,6 +8,7 @@ request, so all processes agree on skipping a bad step and on stopping after a s
 
 from __future__ import annotations
 
+import contextlib
 import math
 import signal
 import time
@@ -163,14 +164,16 @@ class Trainer:
     # ---- one step -------------------------------------------------------------------------
     def _micro_step(self, batch: dict) -> dict[str, torch.Tensor]:
         from devices import fp32_region
-        from geosem.losses.reduce import global_batch
+        from geosem.losses.reduce import global_batch, sample_draws
 
         if "_index" in batch:  # per-sample draws of the loss (geosem.losses.objective)
             batch["_draw_seed"] = build.draw_seeds(self.cfg.run.seed, self.state.global_step, batch["_index"])
         # staged objectives (DenseFlow's pose term): the share of training done
         batch["_progress"] = self.state.global_step / max(1, self.total_steps)
+        draws = sample_draws(batch["_draw_seed"]) if "_draw_seed" in batch else contextlib.nullcontext()
         with self.acc.accumulate(self.model):
-            pred = self.model(batch)
+            with draws:  # the model's own random ops (dropout), keyed by sample as the loss's
+                pred = self.model(batch)
             with fp32_region(pred, device=self.acc.device) as pred32, global_batch(self.acc.num_processes):
                 losses = self.unwrapped.loss(pred32, batch)
             self.acc.backward(losses["total"])
