@@ -43,6 +43,9 @@ def _max_diffs(one: dict[str, torch.Tensor], other: dict[str, torch.Tensor]) -> 
 
 def _check(one, other, world):
     diffs = _max_diffs(one, other)
+    worst = max((d, k) for k, d in diffs.items() if not k.endswith("[key]"))
+    keys = [d for k, d in diffs.items() if k.endswith("[key]")]
+    print(f"{world} processes: max {worst[0]:.2e} ({worst[1]}), key bias {max(keys, default=0):.2e}")
     bad = {k: d for k, d in diffs.items() if d > (KEY_BIAS_TOL if k.endswith("[key]") else TOL)}
     assert not bad, f"{world} processes differ from 1: {bad}"
 

@@ -143,4 +143,5 @@ def test_summary_json_when_the_setup_fails(tmp_path, capsys):
     run = tmp_path / "run"
     assert main(["train", "--config", "tiny", "--run-dir", str(run), *TOY, "train.global_batch=200"]) == 2
     s = json.loads((run / "summary.json").read_text())
-    assert s["exit_reason"].startswith("error ValueError: the training split has 96 samples") and s["steps"] == 0
+    assert s["exit_reason"].startswith("error ValueError: the training split has 96 samples")
+    assert s["steps"] == 0

@@ -14,7 +14,7 @@ class TrainConfig:
     CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {
         "lr_schedule": ("constant", "cosine"), "mixed_precision": ("bf16", "no")}
     global_batch: int = 24  # per-device batch x processes x accumulation
-    per_device_batch: int = 0  # 0 = global_batch / processes (accumulation 1)
+    per_device_batch: int = 0  # 0: global_batch split over the processes (no accumulation); > 0: a cap
     epochs: int = 25  # epochs (ignored when max_steps > 0)
     max_steps: int = 0  # optimizer steps; > 0 overrides epochs
     lr: float = 1.0e-4  # Adam learning rate
