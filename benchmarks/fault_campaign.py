@@ -62,9 +62,10 @@ def loop_seconds(run_dir: Path) -> float:
     text = log_text(run_dir)
 
     def stamp(marker: str) -> float:
-        line = next(ln for ln in text.splitlines() if marker in ln)
-        h, m, sec = (int(v) for v in line.split()[0].split(":"))
-        return h * 3600 + m * 60 + sec
+        from datetime import datetime
+
+        line = next(ln for ln in text.splitlines() if marker in ln)  # "2026-01-02 03:04:05 [0/host] ..."
+        return datetime.strptime(" ".join(line.split()[:2]), "%Y-%m-%d %H:%M:%S").timestamp()
 
     return max(1.0, (stamp("INFO run directory") - stamp("INFO finished at step")) * -1.0)
 

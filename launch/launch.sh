@@ -22,8 +22,8 @@
 #   torchrun-style (Kubeflow PyTorchJob): PET_NNODES, PET_NODE_RANK, MASTER_ADDR
 #   Volcano / Kubeflow pods: WORLD_SIZE = pods (nodes), RANK = this pod, MASTER_ADDR
 # NPU topologies need CANN's set_env.sh sourced (ASCEND_TOOLKIT_HOME / ASCEND_HOME_PATH) and get
-# PYTORCH_NPU_ALLOC_CONF=expandable_segments:True unless set; a multi-node run on a host with
-# several network interfaces needs HCCL_SOCKET_IFNAME (NPU) / NCCL_SOCKET_IFNAME (CUDA).
+# PYTORCH_NPU_ALLOC_CONF=expandable_segments:True unless set; a multi-node (npu-nodes) run on a
+# host with several network interfaces needs HCCL_SOCKET_IFNAME.
 # Every rank's stdout / stderr is also written under <run dir>/logs (--tee 3 --log_dir).
 # See docs/training.md, "Launching".
 set -euo pipefail

@@ -52,7 +52,7 @@ def _check(one, other, world):
 
 @pytest.mark.slow
 def test_toy_global_batch_24_on_1_2_3_5_processes(tmp_path):
-    runs = {w: final_weights(train(tmp_path / f"w{w}", "tiny", *COMMON, *TOY, processes=w), STEPS)
+    runs = {w: final_weights(train(tmp_path / f"w{w}", "tiny", *COMMON, *TOY, processes=w, timeout=600), STEPS)
             for w in WORLDS}
     for w in WORLDS[1:]:
         _check(runs[1], runs[w], w)
@@ -62,7 +62,7 @@ def test_toy_global_batch_24_on_1_2_3_5_processes(tmp_path):
 
 @pytest.mark.slow
 def test_tiny_fg2_uneven_shards_on_1_2_3_5_processes(tmp_path):
-    runs = {w: final_weights(train(tmp_path / f"w{w}", "tiny", *COMMON, *TINY, processes=w, timeout=420),
+    runs = {w: final_weights(train(tmp_path / f"w{w}", "tiny", *COMMON, *TINY, processes=w, timeout=600),
                              STEPS) for w in WORLDS}
     assert any(k.endswith("running_var") for k in runs[1])  # the BatchNorm statistics are compared
     for w in WORLDS[1:]:

@@ -64,6 +64,13 @@ def test_npu_nodes_2x8_by_hand(tmp_path):
     assert _opt(cmd, "--config_file").endswith("accelerate_npu_multinode.yaml")
 
 
+def test_user_settings_win(tmp_path):
+    cmd = _dry("npu-nodes", tmp_path, NNODES="2", NODE_RANK="0", MASTER_ADDR="n0", RDZV_BACKEND="static",
+               PYTORCH_NPU_ALLOC_CONF="max_split_size_mb:128", MASTER_PORT="29612", NPROC="4", **CANN)
+    assert _opt(cmd, "--rdzv_backend") == "static" and "PYTORCH_NPU_ALLOC_CONF=max_split_size_mb:128" in cmd
+    assert _opt(cmd, "--main_process_port") == "29612" and _opt(cmd, "--num_processes") == "8"
+
+
 def test_npu_nodes_restarts_resume_auto(tmp_path):
     cmd = _dry("npu-nodes", tmp_path, NNODES="2", NODE_RANK="0", MASTER_ADDR="n0", MAX_RESTARTS="3", **CANN)
     assert _opt(cmd, "--max_restarts") == "3" and _opt(cmd, "--resume") == "auto"

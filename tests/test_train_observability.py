@@ -108,6 +108,14 @@ def test_summary_json_when_finished(tmp_path):
     assert "train/loss/total" in s["final_metrics"] and "loc_mean_m" in s["final_validation"]
 
 
+def test_summary_json_at_stop_at_step(tmp_path):
+    tr = make_trainer(tmp_path, "train.max_steps=4", "train.val_every=-1", stop_at_step=2)
+    assert fit(tr) == 0
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["exit_reason"] == "stop_at_step" and s["steps"] == 2
+    assert s["last_checkpoint"].endswith("00000002")
+
+
 def test_summary_json_after_an_error(tmp_path):
     class AlwaysNaN(ToyModel):
         def loss(self, pred, batch):
