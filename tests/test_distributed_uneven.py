@@ -52,8 +52,8 @@ def _check(one, other, world):
 
 @pytest.mark.slow
 def test_toy_global_batch_24_on_1_2_3_5_processes(tmp_path):
-    runs = {w: final_weights(train(tmp_path / f"w{w}", "tiny", *COMMON, *TOY, processes=w, timeout=600), STEPS)
-            for w in WORLDS}
+    runs = {w: final_weights(train(tmp_path / f"w{w}", "tiny", *COMMON, *TOY, processes=w, timeout=600),
+                             STEPS) for w in WORLDS}
     for w in WORLDS[1:]:
         _check(runs[1], runs[w], w)
     log = (tmp_path / "w5" / "train.log").read_text()
