@@ -5,14 +5,16 @@ A config is the structured :class:`Config` (sections ``run``, ``data``, ``model`
 relative to itself) and ``key=value`` overrides. A mistyped key fails at start-up with the
 list of valid keys at that level.
 
-The experiment configs ship with the package (``geosem/configs/*.yaml``, :data:`CONFIG_DIR`):
+The experiment configs are the top-level ``configs/*.yaml`` (study files in ``configs/studies/``),
+shipped inside the package by ``pip install .`` (:data:`CONFIG_DIR`, :data:`STUDY_DIR`):
 ``--config`` takes a file path, a shipped config's name (``tiny``, ``vigor_cross_unknown_gs_fg2``)
-or the historical ``configs/<name>.yaml`` spelling (see :func:`resolve_config_path`).
+or the ``configs/<name>.yaml`` spelling from any directory (see :func:`resolve_config_path`).
 """
 
 from __future__ import annotations
 
 import subprocess
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -49,35 +51,88 @@ class ConfigError(ValueError):
     """A config file or override that does not fit the typed defaults."""
 
 
-CONFIG_DIR = Path(__file__).resolve().parent / "configs"  # the shipped experiment configs
-_CHECKOUT_CONFIGS = Path(__file__).resolve().parents[1] / "configs"  # where they lived before
+_PACKAGED_CONFIGS = Path(__file__).resolve().parent / "configs"  # an install: the package data
+_CHECKOUT_CONFIGS = Path(__file__).resolve().parents[1] / "configs"  # a source checkout / editable install
+# the shipped experiment configs: the top-level configs/ of the checkout, mapped into the package
+# as geosem/configs/ by `pip install .` (pyproject.toml's package-dir); study files apart
+CONFIG_DIR = _PACKAGED_CONFIGS if _PACKAGED_CONFIGS.is_dir() else _CHECKOUT_CONFIGS
+STUDY_DIR = CONFIG_DIR / "studies"
+# spellings of a config's folder that name the shipped one from any working directory: the
+# checkout's (configs/, configs/studies/) and the configs' former home inside the package
+_SHIPPED_SPELLINGS = (Path("configs"), Path("configs/studies"), Path("geosem/configs"))
 
 
 def config_names() -> list[str]:
-    """Names of the shipped configs (``tiny``, ``demo``, ``vigor_cross_unknown_gs_fg2``, ...)."""
+    """Names of the shipped training configs (``tiny``, ``demo``, ``vigor_cross_unknown_gs_fg2``, ...)."""
     return sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
 
 
-def resolve_config_path(spec: str | Path) -> Path:
+def study_names() -> list[str]:
+    """Names of the shipped study files (``study_smoke``, ``study_ablation``, ...)."""
+    return sorted(p.stem for p in STUDY_DIR.glob("*.yaml"))
+
+
+KINDS = ("train", "study")  # what a --config names: a training config or a study file
+
+
+def training_config_names() -> list[str]:
+    """The shipped training configs a user picks from (``*_base`` files only extend others)."""
+    return [n for n in config_names() if not n.endswith("_base")]
+
+
+def resolve_config_path(spec: str | Path, kind: str = "train") -> Path:
     """The YAML file ``spec`` names.
 
-    In order: an existing file; a shipped config's name (``tiny`` or ``tiny.yaml``); a missing
-    ``configs/<name>.yaml`` relative to the working directory or the source checkout (the
-    configs' former place) -> the shipped file of that name. Anything else is a ConfigError
-    listing the shipped names.
+    In order: an existing file; a shipped config's or study file's name (``tiny``,
+    ``tiny.yaml``, ``study_smoke``); a missing ``configs/<name>.yaml`` /
+    ``configs/studies/<name>.yaml`` relative to the working directory or the source checkout
+    (also the former ``geosem/configs/<name>.yaml``) -> the shipped file of that name. Anything
+    else is a ConfigError with the closest names ("did you mean") and the shipped names of
+    ``kind`` (``train``: training configs; ``study``: study files).
     """
     path = Path(spec)
     if path.is_file():
         return path
     name = path.name if path.suffix in (".yaml", ".yml") else path.name + ".yaml"
-    shipped = CONFIG_DIR / name
     bare = len(path.parts) == 1
-    old_home = path.parent.resolve() in (Path.cwd().resolve() / "configs", _CHECKOUT_CONFIGS) or (
-        not path.is_absolute() and path.parent == Path("configs"))
-    if (bare or old_home) and shipped.is_file():
-        return shipped
-    raise ConfigError(f"config {str(spec)!r} not found: neither a file nor a shipped config; shipped "
-                      f"configs ({CONFIG_DIR}): {', '.join(config_names())}")
+    parent = path.parent.resolve()
+    old_home = parent in (_CHECKOUT_CONFIGS, _CHECKOUT_CONFIGS / "studies") or any(
+        parent == (Path.cwd() / s).resolve() or (not path.is_absolute() and path.parent == s)
+        for s in _SHIPPED_SPELLINGS)
+    if bare or old_home:
+        for shipped in (CONFIG_DIR / name, STUDY_DIR / name):
+            if shipped.is_file():
+                return shipped
+    raise ConfigError(_not_found(str(spec), Path(name).stem, kind))
+
+
+def _not_found(spec: str, stem: str, kind: str) -> str:
+    import difflib
+
+    names, folder, what = ((study_names(), STUDY_DIR, "study file") if kind == "study"
+                           else (training_config_names(), CONFIG_DIR, "training config"))
+    close = difflib.get_close_matches(stem, names, n=3, cutoff=0.6)
+    other = "training config" if kind == "study" else "study file"
+    near_other = difflib.get_close_matches(stem, study_names() if kind != "study" else config_names(),
+                                           n=1, cutoff=0.8)
+    hint = f" Did you mean {' or '.join(close)}?" if close else ""
+    if not close and near_other:
+        hint = (f" {near_other[0]} is a {other}: "
+                f"geosem {'study' if kind != 'study' else 'train'} --config {near_other[0]}.")
+    return (f"config {spec!r} not found: neither a file nor a shipped {what}.{hint} "
+            f"Shipped {what}s ({folder}): {', '.join(names)}")
+
+
+def check_kind(node: Any, path: Path, kind: str) -> None:
+    """A ConfigError when a study file is given where a training config is expected, or back."""
+    is_study = isinstance(node, DictConfig) and "variants" in node
+    stem = path.stem
+    if kind == "train" and is_study:
+        raise ConfigError(f"{path} is a study file (variants x seeds), not a training config: "
+                          f"run it with geosem study --config {stem}")
+    if kind == "study" and isinstance(node, DictConfig) and not is_study:
+        raise ConfigError(f"{path} is a training config, not a study file (it has no 'variants'): "
+                          f"train it with geosem train --config {stem}, or list it as a study's variant")
 
 
 def _valid_keys(node: Any, dotted: str) -> list[str]:
@@ -113,6 +168,7 @@ def _read_yaml(path: Path, seen: tuple[Path, ...] = ()) -> list[tuple[DictConfig
         raise ConfigError(f"{path}: cannot parse YAML: {e}") from e
     if not isinstance(node, DictConfig):
         raise ConfigError(f"{path}: expected a mapping at the top level")
+    check_kind(node, path, "train")
     chain: list[tuple[DictConfig, str]] = []
     base = node.pop("base", None)
     if base is not None:
@@ -142,32 +198,16 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     return cfg
 
 
-def _registry_choices() -> dict[str, Any]:
-    """Enumerated keys whose valid values live in a registry or a module table (read lazily)."""
+# Enumerated keys whose valid values a component registry knows. The typed config never imports
+# the models it configures: geosem.models.registry adds its registries here when it is imported
+# (the CLI and the model builder import it), so ``model.backend`` & co. are checked at load time
+# there; without it a bad name fails when the model is built, with the same list.
+_CHOICE_SOURCES: dict[str, Callable[[], list[str]]] = {}
 
-    def models(name: str):
-        def get() -> list[str]:
-            from geosem.models import registry
 
-            registry.register_all()
-            return getattr(registry, name).names() + (["toy"] if name == "BACKENDS" else [])
-        return get
-
-    def table(module: str, name: str):
-        def get() -> list[str]:
-            import importlib
-
-            return list(getattr(importlib.import_module(module), name))
-        return get
-
-    return {"model.backend": models("BACKENDS"), "model.encoder.name": models("ENCODERS"),
-            "model.height_mode": models("HEIGHT_MODES"), "model.lifting": models("LIFTINGS"),
-            "model.projector": models("PROJECTORS"),
-            "model.proj_norm": table("geosem.models.batchnorm", "PROJ_NORMS"),
-            "model.denseflow.norm": table("geosem.models.batchnorm", "PROJ_NORMS"),
-            "loss.vce_frame": table("geosem.losses.base", "VCE_FRAMES"),
-            "loss.depth_target": table("geosem.losses.geometry", "DEPTH_TARGETS"),
-            "loss.height_target": table("geosem.losses.geometry", "HEIGHT_TARGETS")}
+def add_choices(key: str, source: Callable[[], list[str]]) -> None:
+    """Check ``key`` (``model.backend``) against ``source()`` (read lazily) whenever a config loads."""
+    _CHOICE_SOURCES[key] = source
 
 
 def _class_choices(node: Any, prefix: str = "") -> dict[str, tuple[str, ...]]:
@@ -196,7 +236,7 @@ def check_choices(cfg: DictConfig) -> None:
         parse_device_spec(cfg.run.device)
     except ValueError as e:
         raise ConfigError(f"run.device: {e}") from None
-    tables: dict[str, Any] = {**_class_choices(cfg), **_registry_choices()}
+    tables: dict[str, Any] = {**_class_choices(cfg), **_CHOICE_SOURCES}
     for key, values in tables.items():
         value = OmegaConf.select(cfg, key, default=None)
         if value is None:

@@ -11,8 +11,9 @@ import torch
 
 from geosem.config import load_config
 from geosem.geometry import SE2, BEVGrid
+from geosem.models.build import build_model, register_all
 from geosem.models.denseflow import DenseFlow, ResNetFeatures, confidence_term, gt_flow
-from geosem.models.registry import BACKENDS, build_model, register_all
+from geosem.models.registry import BACKENDS
 from geosem.models.testing import random_batch, random_targets
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -264,7 +265,7 @@ def _train_cli(run_dir, resume=None, stop_at_step=0):
     over = [f"{k}={v}" for k, v in TINY.items() if k != "model.grid.extent"]
     over += ["run.deterministic=true", "train.global_batch=2", "train.max_steps=4", "data.num_workers=0",
              "train.val_every=4", "train.val_max_samples=4", "train.image_every=0", "train.ckpt_every=0"]
-    cfg = load_config(root / "geosem" / "configs" / "tiny.yaml", over)
+    cfg = load_config(root / "configs" / "tiny.yaml", over)
     return train_main(cfg, Path(run_dir), resume, stop_at_step)
 
 

@@ -20,12 +20,13 @@ from pathlib import Path
 
 import pytest
 import torch
-from dist_helpers import ROOT, final_weights, train
+from dist_helpers import final_weights, train
 
+pytestmark = pytest.mark.slow  # 9 training subprocesses, 3 of them torchrun launches of 2 processes
 STEPS, LR = 4, 1.0e-4
 ARGS = [f"train.max_steps={STEPS}", "train.val_every=-1", "train.image_every=0", "train.ckpt_every=0",
         "train.log_every=1", "run.deterministic=true", f"train.lr={LR}",
-        f"data.root={ROOT / 'data_cache' / 'synth_tiny' / 'VIGOR'}"]
+        "data.root=data_cache/synth_tiny/VIGOR"]  # under the test's working directory (tests/conftest.py)
 FG2 = ["model.projector=fg2", "model.proj_dims=[16]", "model.proj_attn_layers=1", "model.proj_attn_heads=2",
        "model.proj_norm=global_batch"]  # FG^2's projector (BatchNorm) at tiny widths
 DENSEFLOW = ["model.backend=denseflow", *(f"model.denseflow.{k}" for k in (

@@ -1,4 +1,4 @@
-"""The study file (``geosem/configs/study_*.yaml``): variants x seeds on one data preset.
+"""The study file (``configs/studies/study_*.yaml``): variants x seeds on one data preset.
 
 A variant is a training config plus ``key=value`` overrides, so any option can be listed. Every
 run of the study is ``<variant config> <- overrides <- preset/max_steps keys <- variant overrides
@@ -168,13 +168,14 @@ def load_study(path: str | Path, overrides: list[str] | None = None) -> StudyCon
     ``key=value`` overrides of its own keys (``max_steps=2``, ``seeds=[0]``, ``diagnose.viz=0``)."""
     from omegaconf import OmegaConf
 
-    from geosem.config import resolve_config_path
+    from geosem.config import check_kind, resolve_config_path
 
-    p = resolve_config_path(path)
+    p = resolve_config_path(path, kind="study")
     try:
         node = OmegaConf.load(p)
     except Exception as e:
         raise ConfigError(f"{p}: cannot parse YAML: {e}") from e
+    check_kind(node, p, "study")
     for item in overrides or []:
         if "=" not in item:
             raise ConfigError(f"study override '{item}': expected key=value")
@@ -195,6 +196,41 @@ def variant_config_path(study: StudyConfig, v: VariantSpec) -> Path:
 
     beside = Path(study.source).parent / v.config
     return beside if beside.is_file() else resolve_config_path(v.config)
+
+
+@dataclass
+class Run:
+    """One (variant, seed) of a study: its run folder and resolved training config."""
+
+    variant: VariantSpec
+    seed: int
+    dir: Path
+    cfg: object  # the resolved training config
+
+    @property
+    def key(self) -> str:
+        return f"{self.variant.name}/seed{self.seed}"
+
+
+def _output_dir(run: Run, command: str, kind: str, split: str) -> Path:
+    """``<run>/<command>/<kind>_<split as evaluated>/``, the layout of ``geosem eval`` / ``diagnose``
+    (docs/training.md, "Output names"); a study made before that layout keeps its
+    ``<run>/<command>_<kind>_<split>/`` folders."""
+    from geosem.data.build import split_label
+
+    new = run.dir / command / f"{kind}_{split_label(run.cfg.data, split)}"
+    old = run.dir / f"{command}_{kind}_{split}"
+    return old if old.is_dir() and not new.is_dir() else new
+
+
+def eval_dir(study: StudyConfig, run: Run, kind: str) -> Path:
+    """Where the study's evaluation of ``run``'s ``kind`` (last / best) checkpoint goes."""
+    return _output_dir(run, "eval", kind, study.eval.split)
+
+
+def diagnose_dir(study: StudyConfig, run: Run, kind: str) -> Path:
+    """Where the study's diagnosis of ``run``'s ``kind`` checkpoint goes."""
+    return _output_dir(run, "diagnose", kind, study.diagnose.split)
 
 
 def run_overrides(study: StudyConfig, v: VariantSpec, seed: int) -> list[str]:

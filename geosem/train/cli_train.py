@@ -138,8 +138,32 @@ def ensure_encoder(cfg) -> None:
              seed=int(enc.init_seed), log=lambda m: print(m, file=sys.stderr))
 
 
+DEFAULT_CACHE = "data_cache"  # the only folder (under the working directory) a run generates data into
+
+
+def under_default_cache(root: str | Path) -> bool:
+    """Whether ``root`` lies inside ``./data_cache/`` (symbolic links are not followed)."""
+    import os
+
+    cache = os.path.abspath(DEFAULT_CACHE)
+    return os.path.abspath(root).startswith(cache + os.sep)
+
+
+def check_data_root(cfg) -> None:
+    """Pre-flight, before anything is written: a ``data.root`` that does not exist is an error
+    naming the key, unless it is a synthetic preset's place under the default cache (which
+    :func:`ensure_synthetic` then generates). A typo'd path never becomes a generated data set."""
+    preset, root = cfg.data.synth_preset, Path(cfg.data.root)
+    if cfg.data.dataset == "toy" or root.exists() or (preset and under_default_cache(root)):
+        return
+    hint = (f"; the synthetic '{preset}' set is generated on first use only under ./{DEFAULT_CACHE}/ "
+            f"(run geosem synth --preset {preset} --out {root.parent} to make it there)" if preset else "")
+    raise FileNotFoundError(f"data.root={cfg.data.root}: no such folder{hint}")
+
+
 def ensure_synthetic(cfg) -> None:
-    """Generate ``data.synth_preset`` under the dataset root's parent when the root is absent."""
+    """Generate ``data.synth_preset`` under the dataset root's parent when the root is absent and
+    lies under the default cache (:func:`check_data_root` refuses any other missing root)."""
     preset, root = cfg.data.synth_preset, Path(cfg.data.root)
     if not preset or cfg.data.dataset == "toy":
         return
@@ -147,6 +171,7 @@ def ensure_synthetic(cfg) -> None:
         _check_synth_seed(cfg, root)
         _ensure_teacher_like(cfg)
         return
+    check_data_root(cfg)
     from devices import dist_env
 
     if not dist_env().is_main:
@@ -208,8 +233,10 @@ def train_main(cfg, run_dir: Path, resume: str | None, stop_at_step: int = 0, ex
     from geosem.train.runlock import RunLock
 
     resolve_device(str(cfg.run.device))  # fail fast (DeviceUnavailable) before the lock and the data
-    check_world_size(cfg)
+    check_world_size(cfg)  # a world size the global batch cannot split: refused before any write
+    check_data_root(cfg)  # a missing data.root stops the run before anything is written
     run_dir = Path(run_dir)
+    fresh, failed_start = not run_dir.exists(), False  # a failed start removes a run dir it made
     lock = None
     if dist_env().is_main:
         try:
@@ -219,9 +246,46 @@ def train_main(cfg, run_dir: Path, resume: str | None, stop_at_step: int = 0, ex
                               f"run dir") from e
     try:
         return _train_locked(cfg, run_dir, resume, stop_at_step, extend, lock)
+    except BaseException as e:
+        failed_start = bool(getattr(e, "failed_start", False))
+        raise
     finally:
         if lock is not None:
             lock.release()
+        if fresh and failed_start and lock is not None:
+            import shutil
+
+            shutil.rmtree(run_dir, ignore_errors=True)
+
+
+def _log_failed_start(e: BaseException) -> None:
+    """The error of a start that failed after it began writing the run's ``train.log`` goes into
+    that log (stderr gets it from the caller); a start refused by its checks wrote nothing and
+    writes nothing."""
+    import logging
+
+    from geosem.train.runlog import LOG
+
+    record = LOG.makeRecord(LOG.name, logging.ERROR, __file__, 0, "failed to start: %s: %s",
+                            (type(e).__name__, e), None)
+    for handler in LOG.handlers:
+        if isinstance(handler, logging.FileHandler):
+            handler.handle(record)
+
+
+def _train_locked(cfg, run_dir: Path, resume, stop_at_step: int, extend: bool, lock) -> int:
+    """Check, write the run's files, build the trainer, train. An error before the first step is
+    a failed start: written into ``train.log`` when the run had begun writing it, and marked
+    (``failed_start``) for :func:`train_main`, which removes a run dir it created."""
+    try:
+        trainer = _start(cfg, run_dir, resume, stop_at_step, extend, lock)
+    except BaseException as e:
+        _log_failed_start(e)
+        e.failed_start = True
+        raise
+    from geosem.train.fit import fit
+
+    return fit(trainer)
 
 
 def _choose_checkpoint(cfg, run_dir: Path, resume, extend: bool, lock):
@@ -235,11 +299,10 @@ def _choose_checkpoint(cfg, run_dir: Path, resume, extend: bool, lock):
     return ckpt, cleaned, skipped, moved, extended
 
 
-def _train_locked(cfg, run_dir: Path, resume, stop_at_step: int, extend: bool, lock) -> int:
+def _start(cfg, run_dir: Path, resume, stop_at_step: int, extend: bool, lock):
     from devices import dist_env
     from geosem.config import save_resolved
     from geosem.train.build import start_processes
-    from geosem.train.fit import fit
     from geosem.train.loop import Trainer
     from geosem.train.ranks import check_shared_dir, on_main
     from geosem.train.runlock import describe
@@ -269,18 +332,11 @@ def _train_locked(cfg, run_dir: Path, resume, stop_at_step: int, extend: bool, l
         LOG.warning("--extend: the run goes on past its planned end: %s", change)
     if resume == "auto" and ckpt is None:
         LOG.info("--resume auto: no checkpoint in %s, starting from scratch", run_dir)
-    try:
-        ensure_synthetic(cfg)
-        ensure_encoder(cfg)
-        trainer = Trainer(cfg, run_dir, resume=ckpt, stop_at_step=stop_at_step, extend=extend)
-    except BaseException as e:  # the run dir exists: say why it ended there too (fit does after this)
-        if is_main:
-            from geosem.train.perf import RunStats, write_summary
-
-            write_summary(run_dir / "summary.json", None, RunStats(), f"error {type(e).__name__}: {e}", 1)
-        raise
+    ensure_synthetic(cfg)
+    ensure_encoder(cfg)
+    trainer = Trainer(cfg, run_dir, resume=ckpt, stop_at_step=stop_at_step, extend=extend)
     LOG.info("run directory %s (TensorBoard: tensorboard --logdir %s)", run_dir, run_dir / "tb")
-    return fit(trainer)
+    return trainer
 
 
 def run(args) -> int:
