@@ -34,8 +34,8 @@ def train(run_dir: Path, config: str, *args: str, processes: int = 1, timeout: i
           env: dict | None = None) -> Path:
     """``geosem train --config <config> --run-dir <run_dir> <args>``; asserts it succeeded."""
     cmd = torchrun(processes, "-m", "geosem", "train", "--config", config, "--run-dir", str(run_dir), *args)
-    res = subprocess.run(cmd, env={**ENV, **(env or {})}, cwd=ROOT, capture_output=True, text=True,
-                         timeout=timeout)
+    # the test's working directory (a tmp folder, tests/conftest.py): relative paths stay under it
+    res = subprocess.run(cmd, env={**ENV, **(env or {})}, capture_output=True, text=True, timeout=timeout)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     return run_dir
 

@@ -7,7 +7,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from dist_helpers import ENV, ROOT, torchrun, train
+from dist_helpers import ENV, torchrun, train
 
 HERE = Path(__file__).resolve().parent
 TOY = ["data.dataset=toy", "model.backend=toy", "run.device=cpu", "train.val_images=0", "train.val_every=-1",
@@ -16,7 +16,7 @@ TOY = ["data.dataset=toy", "model.backend=toy", "run.device=cpu", "train.val_ima
 
 @pytest.mark.slow
 def test_rank_agreement_helpers(tmp_path):
-    res = subprocess.run(torchrun(2, str(HERE / "_ranks_main.py"), str(tmp_path)), env=ENV, cwd=ROOT,
+    res = subprocess.run(torchrun(2, str(HERE / "_ranks_main.py"), str(tmp_path)), env=ENV,
                          capture_output=True, text=True, timeout=180)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     seen = [json.loads((tmp_path / f"rank{r}.json").read_text()) for r in range(2)]
@@ -52,7 +52,7 @@ def test_one_warning_per_event_on_stderr(tmp_path):
     """A bad step every rank agrees on is warned once on stderr (rank 0), and each rank's own log has it."""
     run = tmp_path / "run"
     cmd = torchrun(2, str(HERE / "_nan_step_main.py"), str(run))
-    res = subprocess.run(cmd, env=ENV, cwd=ROOT, capture_output=True, text=True, timeout=180)
+    res = subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=180)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     skipped = [ln for ln in res.stderr.splitlines() if "step 2 skipped: non-finite" in ln]
     assert len(skipped) == 1 and " [0/" in skipped[0], res.stderr[-3000:]

@@ -14,7 +14,7 @@ exception goes.
 
 import pytest
 import torch
-from dist_helpers import ROOT, final_weights, train
+from dist_helpers import final_weights, train
 
 STEPS = 4
 WORLDS = (1, 2, 3, 5)
@@ -24,7 +24,7 @@ TOY = ["data.dataset=toy", "model.backend=toy", "train.global_batch=24", "train.
        "train.val_images=0"]
 TINY = ["train.global_batch=7", "train.lr=1e-4", "model.projector=fg2", "model.proj_dims=[16]",
         "model.proj_attn_layers=1", "model.proj_attn_heads=2", "model.proj_norm=global_batch",
-        f"data.root={ROOT / 'data_cache' / 'synth_tiny' / 'VIGOR'}"]
+        "data.root=data_cache/synth_tiny/VIGOR"]  # under the test's working directory (tests/conftest.py)
 TOL, KEY_BIAS_TOL = 1e-5, 2 * 1e-4 * STEPS * 1.01  # issue 24: the key bias goes, and so does its tolerance
 
 
