@@ -8,6 +8,7 @@ request, so all processes agree on skipping a bad step and on stopping after a s
 
 from __future__ import annotations
 
+import contextlib
 import math
 import signal
 import time
@@ -19,7 +20,7 @@ from geosem.train import build
 from geosem.train.batching import resolve_batch
 from geosem.train.checkpoint import CheckpointWriter, load_model_weights, restore_rng
 from geosem.train.evaluate import VizCollector, predict_modes, to_device
-from geosem.train.runlog import LOG, TBLogger
+from geosem.train.runlog import LOG, RANK_LOCAL, TBLogger
 from geosem.train.state import RunState, check_resume_config, config_yaml
 
 # signals that save a checkpoint and stop (exit 128 + signal); SIGHUP: the terminal closed
@@ -41,27 +42,32 @@ class Trainer:
         if resume is not None:
             self._resume(resume)
         self.loss_history: list[float] = []  # global total loss of every step (tests, bench)
+        self.last_grad_norm: torch.Tensor | None = None  # of the last applied step (the clip's)
+        self.last_val: dict[str, float] = {}
+        self.flops_per_sample: float | None = None  # counted at the session's first step
+        from geosem.train.perf import peak_tflops
+
+        self.peak_tflops, self.peak_source = peak_tflops(torch.device(self.acc.device),
+                                                         str(cfg.train.mixed_precision) == "bf16")
 
     # ---- build ----------------------------------------------------------------------------
     def _setup(self, model) -> None:
-        from accelerate import PartialState
-
-        from devices import accelerate_cpu_flag, seed_everything, set_deterministic
+        from devices import seed_everything
 
         cfg = self.cfg
-        if cfg.run.deterministic:
-            set_deterministic(True)
-        self.device = build.bind_run_device(cfg, LOG)
-        processes = PartialState(cpu=accelerate_cpu_flag(self.device)).num_processes
+        self.device, processes = build.start_processes(cfg, LOG)
         self.plan = resolve_batch(cfg.train.global_batch, cfg.train.per_device_batch, processes)
         acc = build.make_accelerator(self.device, mixed_precision="no",
                                      gradient_accumulation_steps=self.plan.accumulation)
         self.acc = acc
         ds_plugin = getattr(acc.state, "deepspeed_plugin", None)
         if ds_plugin is not None:  # the loaders are not prepared: fill DeepSpeed's "auto" sizes
-            ds_plugin.deepspeed_config["train_micro_batch_size_per_gpu"] = self.plan.per_device
+            # DeepSpeed checks micro x accumulation x world == train_batch_size, which an uneven
+            # split breaks; its sizes only enter its logs (the loop draws and scales the batches)
+            micro = self.plan.shard(acc.process_index)
+            ds_plugin.deepspeed_config["train_micro_batch_size_per_gpu"] = micro
             ds_plugin.deepspeed_config["gradient_accumulation_steps"] = self.plan.accumulation
-            ds_plugin.deepspeed_config["train_batch_size"] = self.plan.global_batch
+            ds_plugin.deepspeed_config["train_batch_size"] = micro * self.plan.accumulation * processes
         seed_everything(int(cfg.run.seed))
         model = model if model is not None else build.build_model(cfg)
         self.train_set = build.EpochSeeded(build.build_dataset(cfg, "train"), cfg.run.seed)
@@ -114,6 +120,9 @@ class Trainer:
         self.optimizer.optimizer.load_state_dict(ck["optimizer"])
         self.state = RunState.from_dict(ck["trainer"])
         self.state.last_checkpoint = str(path)
+        from geosem.train.ranks import assert_same
+
+        assert_same("the resumed checkpoint and step", (str(path), self.state.global_step))
         self.scheduler.load_state_dict(self.state.scheduler)
         if self.state.processes != self.plan.processes:
             LOG.warning("resuming a %d-process run on %d processes: data order is kept, RNG streams are not",
@@ -133,7 +142,8 @@ class Trainer:
             LOG.warning("%s: continuing with fresh RNG streams, the run will not repeat exactly", why)
             return
         if not ck["rng_is_own"] and self.state.processes == self.plan.processes:
-            LOG.warning("%s has no RNG state of process %d; using process 0's", path, self.acc.process_index)
+            LOG.warning("%s has no RNG state of process %d; using process 0's", path, self.acc.process_index,
+                        extra=RANK_LOCAL)
         restore_rng(ck["rng"])
 
     # ---- signals --------------------------------------------------------------------------
@@ -156,19 +166,45 @@ class Trainer:
     # ---- one step -------------------------------------------------------------------------
     def _micro_step(self, batch: dict) -> dict[str, torch.Tensor]:
         from devices import fp32_region
-        from geosem.losses.reduce import global_batch
+        from geosem.losses.reduce import global_batch, sample_draws
 
         if "_index" in batch:  # per-sample draws of the loss (geosem.losses.objective)
             batch["_draw_seed"] = build.draw_seeds(self.cfg.run.seed, self.state.global_step, batch["_index"])
         # staged objectives (DenseFlow's pose term): the share of training done
         batch["_progress"] = self.state.global_step / max(1, self.total_steps)
+        draws = sample_draws(batch["_draw_seed"]) if "_draw_seed" in batch else contextlib.nullcontext()
         with self.acc.accumulate(self.model):
-            pred = self.model(batch)
+            with draws:  # the model's own random ops (dropout), keyed by sample as the loss's
+                pred = self.model(batch)
             with fp32_region(pred, device=self.acc.device) as pred32, global_batch(self.acc.num_processes):
                 losses = self.unwrapped.loss(pred32, batch)
             self.acc.backward(losses["total"])
         self._last = ({k: v.detach() if torch.is_tensor(v) else v for k, v in pred.items()}, batch)
         return {k: v.detach().float() for k, v in losses.items()}
+
+    def _counted_micro_step(self, batch: dict) -> dict[str, torch.Tensor]:
+        """:meth:`_micro_step`; the session's first one also counts its FLOPs (forward + backward;
+        the counter only watches the ops, the numbers are the same)."""
+        if self.flops_per_sample is not None:
+            return self._micro_step(batch)
+        from geosem.train.perf import count_flops
+
+        out, flops = count_flops(lambda: self._micro_step(batch))
+        self.flops_per_sample = flops / max(1, self.plan.shard(self.acc.process_index))
+        return out
+
+    def _grad_norm_and_clip(self) -> torch.Tensor | None:
+        """The global gradient norm (a device tensor, read at the next log), clipped to
+        ``train.grad_clip`` when it is > 0; None where the gradients are not held here."""
+        clip = float(self.cfg.train.grad_clip)
+        if clip > 0:
+            norm = self.acc.clip_grad_norm_(self.model.parameters(), clip)
+        else:  # the gradients are already all-reduced: the local norm is the global one
+            grads = [p.grad for p in self.unwrapped.parameters() if p.grad is not None]
+            norm = torch.nn.utils.get_total_norm(grads) if grads else None
+        if norm is None:
+            return None
+        return norm.detach() if torch.is_tensor(norm) else torch.tensor(float(norm))
 
     def _grads_finite(self) -> torch.Tensor:
         """A 0-d bool tensor on the device (no host sync: :meth:`_agree` reads it with the losses)."""
@@ -207,14 +243,13 @@ class Trainer:
             td = time.perf_counter()
             batch = to_device(next(it), self.acc.device)
             data_s += time.perf_counter() - td
-            for k, v in self._micro_step(batch).items():
+            for k, v in self._counted_micro_step(batch).items():
                 sums[k] = sums.get(k, 0) + v / self.plan.accumulation
         mean, bad, stop = self._agree(sums, self._grads_finite())
         if bad:
             self.optimizer.zero_grad(set_to_none=True)
         else:
-            if self.cfg.train.grad_clip > 0:
-                self.acc.clip_grad_norm_(self.model.parameters(), self.cfg.train.grad_clip)
+            self.last_grad_norm = self._grad_norm_and_clip()
             self.optimizer.step()
             self.scheduler.step()
             self.optimizer.zero_grad(set_to_none=True)
@@ -253,6 +288,7 @@ class Trainer:
         from geosem.train.metrics import metrics_from_rows
 
         m = metrics_from_rows(rows, kitti=self.cfg.data.dataset == "kitti")
+        self.last_val = {k: float(v) for k, v in m.items()}
         self.tb.scalars({f"val/{k}": v for k, v in m.items() if not math.isnan(v)}, self.state.global_step)
         LOG.info("validation at step %d: mean localisation error %.2f m, median %.2f m, mean yaw error "
                  "%.1f deg (%d samples, %d failed)", self.state.global_step, m["loc_mean_m"],
