@@ -1,7 +1,8 @@
 # GS-DenseFlow (paper App. B.6.3; model.denseflow.geosem: true) at CPU size on the synthetic demo set:
 # synth_denseflow.yaml with the 21 x 21 x 11 query grid, GeoSem's radial head (64 bins), the vertical
 # head, the semantic head on the correlated maps and the geometry / semantic / hard-negative terms at
-# unit weight. CPU departures: those of synth_denseflow.yaml.
+# unit weight, on GeoSem's metric grid (extent: grid). CPU departures: those of synth_denseflow.yaml
+# (random init among them).
 base: synth_denseflow.yaml
 run:
   name: synth_gs_denseflow
@@ -14,6 +15,7 @@ model:
   semantic_hidden: 64
   denseflow:
     geosem: true
+    extent: grid
 loss:
   geometry: true
   semantic: true

@@ -108,15 +108,31 @@ class DenseFlowConfig:
     """``model.backend: denseflow`` (DenseFlow, Song et al. NeurIPS 2023; docs/model.md). Defaults:
     DenseFlow's VIGOR code (zexianghui/DenseFlow_localization, checked in docs/model.md)."""
 
-    CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {"gru": ("sep", "conv"), "pose_loss": ("l1", "vce"),
-                                                     "norm": PROJ_NORMS}
+    CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {
+        "gru": ("sep", "conv"), "pose_loss": ("l1", "vce"), "norm": PROJ_NORMS, "init": ("imagenet", "random"),
+        "input_norm": ("none", "imagenet"), "extent": ("tile", "grid"), "loss_cells": ("projected", "on_tile"),
+        "pose_weighting": ("c2", "c")}
     widths: list[int] = field(default_factory=lambda: [64, 64, 128, 256])  # ResNet18 stem, layer1-3
     layer3_stride: int = 1  # DenseFlow: a stride-1 layer3 (features at stride 8); 2 = torchvision's
     norm: str = "global_batch"  # the ResNets' BatchNorm: global_batch (statistics over all processes,
     # process-count invariant; geosem.models.batchnorm) | per_process (nn.BatchNorm2d: DenseFlow's code)
-    weights_path: str = ""  # local torchvision- or timm-format ResNet18 state dict; "" = seeded init
+    init: str = "imagenet"  # imagenet: both ResNets from weights_path, torchvision's ImageNet ResNet18
+    # (resnet18-f37072fd.pth; required, a clear error without it: DenseFlow's code) | random: seeded
+    # random init only (the synthetic / CPU configs and tests; not DenseFlow)
+    weights_path: str = ""  # init imagenet: local torchvision- or timm-format ResNet18 state dict
     # (with layer3_stride 1 its layer3 is not loaded: DenseFlow's own stride-1 layer3 starts from init)
-    init_seed: int = 0  # seed of the random init (every layer)
+    init_seed: int = 0  # seed of the random init (every layer not loaded from weights_path)
+    input_norm: str = "none"  # what the ResNets do to the [0, 1] RGB input: none (DenseFlow's loader:
+    # ToTensor, its Normalize commented out) | imagenet (ImageNet mean / std)
+    extent: str = "tile"  # tile: the n x n BEV covers each sample's satellite tile (cells of W/n pixels,
+    # the metric extent from the sample's sat_mpp: DenseFlow's) | grid: model.grid.extent for every
+    # sample (GS-DenseFlow: GeoSem's metric query grid, which its geometry / semantic terms need)
+    upsample: int = 8  # RAFT's convex upsampling of the flow by this factor (mask head; the flow /
+    # confidence losses and the pose fit at n * upsample cells per side: DenseFlow 8 -> 512 px); 1 = none
+    loss_cells: str = "projected"  # cells of the flow / confidence losses: projected (every cell of the
+    # upsampled projection mask valid_grd: DenseFlow's) | on_tile (also its target on the tile; non-paper)
+    pose_weighting: str = "c2"  # least squares: c2 (centroids by c, cross-covariance by c^2: DenseFlow's
+    # Least_Squares_weight) | c (ordinary weighted Procrustes, c both times)
     camera_height_m: float = 2.0  # fixed camera height of the ground-plane projection (DenseFlow VIGOR: 2 m)
     feat_dim: int = 256  # correlated feature width (DenseFlow fnet: 256)
     refine_blocks: int = 6  # residual blocks of the fnet / cnet (DenseFlow: 6); 0 = a 1x1 conv (CPU)
@@ -132,7 +148,7 @@ class DenseFlowConfig:
     pose_loss: str = "l1"  # l1: DenseFlow's |dx|+|dy| (px) + |dyaw| (deg) | vce: GeoSem's VCE (non-paper)
     lambda_pose: float = 500.0  # weight of the pose term (DenseFlow: 50 x coefficient 10 = 500)
     pose_start: float = 0.625  # fraction of training before which the pose term is off (DenseFlow:
-    # epoch 25 of 40); 0 = from the first step
+    # epoch 25 of 40; train.protocol denseflow also restarts the optimiser there); 0 = from the first step
     geosem: bool = False  # GS-DenseFlow (paper App. B.6.3): model.grid heights, radial x vertical
     # j = ell v, w = j / max(sum_k j, 1e-6), mass sum_k j weighting the pose confidence, semantic head
     # on the correlated maps, hard negatives from the level-0 correlation (loss.* switches, lambda_*)

@@ -31,6 +31,7 @@ L2-normalised correlated features), ``match_logits [B, Ns, Ng]`` (level-0 correl
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 from typing import Any
 
@@ -46,11 +47,18 @@ from geosem.models.lifting import Lifter
 from geosem.models.radial import RadialHead
 from geosem.models.regions import feature_region, fp32_region, to_fp32
 from geosem.models.registry import BACKENDS
-from geosem.pose.predict import require, sat_canvas
+from geosem.pose.predict import require, sat_canvas, sat_cell_centres
 from geosem.pose.procrustes import weighted_procrustes
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+# model.denseflow.input_norm: what the ResNets do to the [0, 1] RGB batch. none: nothing (DenseFlow's
+# loader: ToTensor with its Normalize commented out); imagenet: ImageNet mean / std
+INPUT_NORMS = ("none", "imagenet")
+# the torchvision ImageNet ResNet18 file (torchvision.models.ResNet18_Weights.IMAGENET1K_V1) that
+# DenseFlow's torchvision.models.resnet18(pretrained=True) loads; model.denseflow.init: imagenet needs it
+RESNET18_FILE = "resnet18-f37072fd.pth"
+RESNET18_URL = "https://download.pytorch.org/models/resnet18-f37072fd.pth"
 
 
 # ------------------------------------------------------------------ ResNet18 features
@@ -83,8 +91,11 @@ class ResNetFeatures(nn.Module):
     """
 
     def __init__(self, widths: list[int], layer3_stride: int = 2,
-                 norm: type[nn.BatchNorm2d] = nn.BatchNorm2d) -> None:
+                 norm: type[nn.BatchNorm2d] = nn.BatchNorm2d, input_norm: str = "imagenet") -> None:
         super().__init__()
+        if input_norm not in INPUT_NORMS:
+            raise ValueError(f"model.denseflow.input_norm: unknown {input_norm!r}; valid: {sorted(INPUT_NORMS)}")
+        self.input_norm = input_norm
         if len(widths) != 4 or min(widths) < 1:
             raise ValueError(f"model.denseflow.widths: expected 4 positive widths, got {list(widths)}")
         if int(layer3_stride) not in (1, 2):
@@ -101,7 +112,9 @@ class ResNetFeatures(nn.Module):
         self.out_channels = w3
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = (x - self.mean) / self.std
+        """``x``: RGB in [0, 1]; normalised here, in the model's input path (``input_norm``)."""
+        if self.input_norm == "imagenet":
+            x = (x - self.mean.to(x)) / self.std.to(x)
         x = F.max_pool2d(F.relu(self.bn1(self.conv1(x))), 3, 2, 1)
         return self.layer3(self.layer2(self.layer1(x)))
 
@@ -239,7 +252,7 @@ class UpdateBlock(nn.Module):
     DenseFlow's confidence head ``h -> 2h`` (ReLU) ``-> h/2 -> 1 -> 1`` (1x1), a logit.
     """
 
-    def __init__(self, corr_ch: int, hidden: int, context: int, gru: str = "sep") -> None:
+    def __init__(self, corr_ch: int, hidden: int, context: int, gru: str = "sep", upsample: int = 1) -> None:
         super().__init__()
         if gru not in GRUS:
             raise ValueError(f"model.denseflow.gru: unknown {gru!r}; valid: {sorted(GRUS)}")
@@ -255,12 +268,38 @@ class UpdateBlock(nn.Module):
         self.conf_head = nn.Sequential(nn.Conv2d(h, 2 * h, 3, padding=1), nn.ReLU(),
                                        nn.Conv2d(2 * h, max(h // 2, 1), 3, padding=1),
                                        nn.Conv2d(max(h // 2, 1), 1, 3, padding=1), nn.Conv2d(1, 1, 1))
+        self.mask_head = None  # RAFT's convex-upsampling mask: h -> 2h (ReLU) -> 9 f^2 (1x1)
+        if int(upsample) > 1:
+            f = int(upsample)
+            self.mask_head = nn.Sequential(nn.Conv2d(h, 2 * h, 3, padding=1), nn.ReLU(),
+                                           nn.Conv2d(2 * h, 9 * f * f, 1))
 
     def forward(self, h, ctx, corr, flow):
+        """-> ``(h, delta_flow, conf_logit, mask)``; ``mask [B, 9 f^2, n, n]`` (RAFT's 0.25 scale) or None."""
         mo = torch.cat([self.enc_corr(corr), self.enc_flow(flow)], 1)
         mo = torch.cat([F.relu(self.enc_out(mo)), flow], 1)
         h = self.gru(h, torch.cat([ctx, mo], 1))
-        return h, self.flow_head(h), self.conf_head(h)
+        mask = None if self.mask_head is None else 0.25 * self.mask_head(h)
+        return h, self.flow_head(h), self.conf_head(h), mask
+
+
+def convex_upsample(flow: torch.Tensor, mask: torch.Tensor, f: int) -> torch.Tensor:
+    """RAFT's convex upsampling: ``flow [B, 2, n, n]`` (coarse-cell units), ``mask [B, 9 f^2, n, n]``
+    -> ``[B, 2, f n, f n]`` in fine-cell units; fine cell ``(f i + a, f j + b)`` is the softmax(mask)
+    -weighted mean of ``f x flow`` over the 3 x 3 coarse neighbours of ``(i, j)`` (zero-padded)."""
+    b, c, n, m = flow.shape
+    w = torch.softmax(mask.view(b, 1, 9, f, f, n, m), dim=2)
+    nb = F.unfold(f * flow, [3, 3], padding=1).view(b, c, 9, 1, 1, n, m)
+    up = (w * nb).sum(2)  # [B, 2, f, f, n, m]
+    return up.permute(0, 1, 4, 2, 5, 3).reshape(b, c, f * n, f * m)
+
+
+def upsample_cells(x: torch.Tensor, size: int) -> torch.Tensor:
+    """DenseFlow's ``upConf`` / mask upsampling: bilinear, ``align_corners=True``, ``[B, C, n, n]``
+    -> ``[B, C, size, size]`` (identity at ``size == n``)."""
+    if x.shape[-1] == size:
+        return x
+    return F.interpolate(x, size=(size, size), mode="bilinear", align_corners=True)
 
 
 # ------------------------------------------------------------------ geometry helpers
@@ -281,13 +320,17 @@ def flow_to_sat_metres(flow: torch.Tensor, batch: dict) -> torch.Tensor:
     return canvas.to_metres(px)
 
 
-def gt_flow(batch: dict, grid: BEVGrid, n_sat: int, device) -> tuple[torch.Tensor, torch.Tensor]:
+def gt_flow(batch: dict, grid: BEVGrid, n_sat: int, device,
+            xy_grd: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Ground-truth flow ``[B, 2, n, n]`` (``T_gt`` maps each ground cell onto the tile) and
-    ``on_tile [B, n, n]`` (its target lies inside the satellite cell grid)."""
+    ``on_tile [B, n, n]`` (its target lies inside the satellite cell grid). ``xy_grd [B, n*n, 2]``:
+    the ground cell centres (default: ``grid``'s, ``n = grid.n``); ``n_sat == n`` for DenseFlow."""
     T_gt = SE2.from_yaw_t(require(batch, "gt_yaw_deg", "batch"), require(batch, "gt_xy_m", "batch"))
     T_gt = T_gt.to(device)
-    b, n = len(T_gt), grid.n
-    xy_grd = grid.cell_centres_m().reshape(1, -1, 2).to(device).expand(b, -1, -1)
+    b = len(T_gt)
+    if xy_grd is None:
+        xy_grd = grid.cell_centres_m().reshape(1, -1, 2).to(device).expand(b, -1, -1)
+    n = math.isqrt(xy_grd.shape[1])
     rc = sat_canvas(batch).metres_to_cell(T_gt.apply(xy_grd), n_sat)  # [B, n*n, 2] (row, col)
     target = torch.stack([rc[..., 1], rc[..., 0]], 1).reshape(b, 2, n, n)
     on_tile = ((rc > -0.5) & (rc < n_sat - 0.5)).all(-1).reshape(b, n, n)
@@ -301,11 +344,12 @@ def correlation_pred(pred: dict) -> dict:
     return {**pred, "dustbin": pred["match_logits"].new_zeros(())}
 
 
-def confidence_term(err: torch.Tensor, conf_logit: torch.Tensor, mask: torch.Tensor,
+def confidence_term(err: torch.Tensor, conf: torch.Tensor, mask: torch.Tensor,
                     slope: float) -> torch.Tensor:
     """DenseFlow's confidence loss, summed over the masked cells: ``c sigmoid(s z) + (1 - c)
-    sigmoid(-s z)``, ``c = sigmoid(conf_logit)``, ``z = (e - mean e) / std e`` over the masked cells
-    of the **global** batch (``err``, ``conf_logit``, ``mask``: ``[B, n, n]``; the sums behind the
+    sigmoid(-s z)``, ``c = conf`` (a probability: the sigmoid of the confidence logit, upsampled with
+    the flow), ``z = (e - mean e) / std e`` over the masked cells
+    of the **global** batch (``err``, ``conf``, ``mask``: ``[B, n, n]``; the sums behind the
     mean and the unbiased std are all-reduced, differentiably, inside
     :func:`geosem.losses.reduce.global_batch`). Low where the confidence is high on cells of
     below-average error and low on the others."""
@@ -317,7 +361,7 @@ def confidence_term(err: torch.Tensor, conf_logit: torch.Tensor, mask: torch.Ten
     mean = sums[0] / n
     std = ((sums[1] - n * mean.square()) / (n - 1)).clamp_min(1e-12).sqrt()  # finite gradient at 0
     z = (err - mean) / std
-    c = torch.sigmoid(conf_logit)
+    c = conf
     return ((c * torch.sigmoid(slope * z) + (1 - c) * torch.sigmoid(-slope * z)) * m).sum()
 
 
@@ -336,6 +380,14 @@ class DenseFlow(nn.Module):
         if h <= 0:
             raise ValueError(f"model.denseflow.camera_height_m must be > 0, got {h}")
         self.geosem = bool(df.geosem)
+        self.extent = str(df.extent)
+        self.up = int(df.upsample)
+        if self.up < 1:
+            raise ValueError(f"model.denseflow.upsample must be >= 1 (1 = no upsampling), got {df.upsample}")
+        if self.geosem and self.extent == "tile":
+            raise ValueError("model.denseflow.extent=tile needs a per-sample ground grid, which GeoSem's "
+                             "geometry / semantic / hard-negative terms (model.denseflow.geosem=true) do not "
+                             "take: set model.denseflow.extent=grid for GS-DenseFlow (docs/model.md)")
         lift_grid = g if self.geosem else dataclasses.replace(g, n_z=1, z_min=-h, z_max=-h)
         self.lifter = Lifter(lift_grid, m.lift_chunk, False)
         self.radial_max_m = float(m.radial_max_m)
@@ -343,26 +395,43 @@ class DenseFlow(nn.Module):
         with torch.random.fork_rng(devices=[]):  # seeded init of every layer, global RNG untouched
             torch.manual_seed(int(df.init_seed))
             self._build()
-        if str(df.weights_path):
-            self.enc_grd.load_local(str(df.weights_path))
-            self.enc_sat.load_local(str(df.weights_path))
+        self._load_init(df)
         self.bf16 = str(self.cfg.train.mixed_precision) == "bf16"
         if int(df.iters) < 1 or int(df.corr_levels) < 1 or int(df.corr_radius) < 0:
             raise ValueError(
                 f"model.denseflow: need iters >= 1, corr_levels >= 1, corr_radius >= 0; got {df}"
             )
 
+    def _load_init(self, df: Any) -> None:
+        """``init: imagenet``: both ResNets from the local torchvision ImageNet ResNet18 file (required);
+        ``init: random``: the seeded init only (synthetic / CPU configs, tests; not DenseFlow's)."""
+        path = str(df.weights_path)
+        if str(df.init) == "random":
+            if path:
+                raise ValueError(f"model.denseflow.weights_path={path} with model.denseflow.init=random: "
+                                 f"set init=imagenet to load it, or weights_path='' for the random init")
+            return
+        if not path:
+            raise ValueError(
+                "model.denseflow.weights_path is empty: model.denseflow.init=imagenet (DenseFlow's ResNet18 "
+                f"layers start from ImageNet) needs torchvision's ImageNet ResNet18 state dict {RESNET18_FILE} "
+                f"(torchvision.models.ResNet18_Weights.IMAGENET1K_V1, {RESNET18_URL}) on a local disk: "
+                f"model.denseflow.weights_path=/path/to/{RESNET18_FILE} (nothing is downloaded); "
+                "model.denseflow.init=random trains from a seeded random init instead (not DenseFlow)")
+        self.enc_grd.load_local(path)
+        self.enc_sat.load_local(path)
+
     def _build(self) -> None:
         """Both views' ResNets, the shared feature network, the context network, the update block."""
         df = self.df
-        stride, norm = int(df.layer3_stride), proj_norm(str(df.norm))
-        self.enc_grd = ResNetFeatures(list(df.widths), stride, norm)
-        self.enc_sat = ResNetFeatures(list(df.widths), stride, norm)
+        stride, norm, inorm = int(df.layer3_stride), proj_norm(str(df.norm)), str(df.input_norm)
+        self.enc_grd = ResNetFeatures(list(df.widths), stride, norm, inorm)
+        self.enc_sat = ResNetFeatures(list(df.widths), stride, norm, inorm)
         c, d, blocks = self.enc_grd.out_channels, int(df.feat_dim), int(df.refine_blocks)
         self.fnet = RefineNet(c, d, blocks)  # one network for both views (DenseFlow's fnet)
         self.cnet = RefineNet(c, int(df.hidden_dim) + int(df.context_dim), blocks)
         corr_ch = int(df.corr_levels) * (2 * int(df.corr_radius) + 1) ** 2
-        self.update = UpdateBlock(corr_ch, int(df.hidden_dim), int(df.context_dim), str(df.gru))
+        self.update = UpdateBlock(corr_ch, int(df.hidden_dim), int(df.context_dim), str(df.gru), self.up)
         if self.geosem:  # GS-DenseFlow: GeoSem's radial head, vertical head and semantic head
             m = self.cfg.model
             self.radial = RadialHead([c], int(m.radial_hidden), int(m.radial_bins), float(m.radial_max_m))
@@ -373,9 +442,32 @@ class DenseFlow(nn.Module):
         with feature_region(images.device, self.bf16):
             return net(images).float()
 
+    # ------------------------------------------------------ ground cells
+    def xy_scale(self, batch: dict) -> torch.Tensor | None:
+        """``extent: tile``: per-sample factor ``[B]`` from ``model.grid``'s metres to the tile's (the
+        outer cell centres at ``(W / 2 - W / 2n) mpp``); ``extent: grid``: None."""
+        if self.extent != "tile":
+            return None
+        canvas = sat_canvas(batch)
+        if canvas.height != canvas.width:
+            raise ValueError(f"model.denseflow.extent=tile needs a square tile, got {canvas.height} x {canvas.width}")
+        n = self.grid.n
+        return canvas.mpp.reshape(-1) * canvas.width * (n - 1) / (2 * n) / self.grid.extent
+
+    def ground_cells_m(self, batch: dict, n_cells: int, b: int, device) -> torch.Tensor:
+        """Ground-frame metres of the centres of the BEV subdivided into ``n_cells x n_cells`` (``n`` or
+        ``n * upsample``): ``[B, n_cells^2, 2]``. ``extent: tile``: the tile's cell centres (DenseFlow's
+        BEV is the tile, ``n`` cells of ``W / n`` pixels); ``extent: grid``: ``model.grid``'s cells,
+        each split into ``n_cells / n`` per side."""
+        if self.extent == "tile":
+            return sat_cell_centres(batch, n_cells).to(device)
+        g, f = self.grid, n_cells // self.grid.n
+        fine = BEVGrid(n_cells, g.extent + g.pitch / 2 - g.pitch / (2 * f), 1, 0.0, 0.0)
+        return fine.cell_centres_m().reshape(1, -1, 2).to(device).expand(b, -1, -1)
+
     def ground_bev(self, feat: torch.Tensor, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """Ground-plane BEV ``[B, C, n, n]`` and ``valid_grd [B, n, n]``."""
-        lg = self.lifter.grid_for(batch, tuple(feat.shape[-2:]), feat.shape[0])
+        lg = self.lifter.grid_for(batch, tuple(feat.shape[-2:]), feat.shape[0], self.xy_scale(batch))
         return self.lifter.lift(feat, lg)[..., 0], lg.valid[..., 0]
 
     def geosem_bev(self, feat: torch.Tensor, batch: dict) -> tuple[torch.Tensor, dict]:
@@ -391,7 +483,8 @@ class DenseFlow(nn.Module):
         return self.lifter.weighted_sum(feat, lg, w), out
 
     def estimate(self, bev: torch.Tensor, sat: torch.Tensor) -> dict[str, torch.Tensor]:
-        """RAFT iterations: ``flows [K, B, 2, n, n]``, ``conf_logits [K, B, 1, n, n]``, the level-0
+        """RAFT iterations: ``flows [K, B, 2, n, n]``, ``conf_logits [K, B, 1, n, n]``, with
+        ``upsample > 1`` the convex-upsampled ``flows_up [K, B, 2, f n, f n]``, the level-0
         correlation ``match_logits [B, Ns, Ng]`` and the correlated features."""
         df = self.df
         f_grd, f_sat = self.fnet(bev), self.fnet(sat)
@@ -401,16 +494,20 @@ class DenseFlow(nn.Module):
         b, _, n, _ = bev.shape
         base = identity_coords(b, n, bev.device)
         flow = torch.zeros_like(base)
-        flows, confs = [], []
+        flows, confs, ups = [], [], []
         for _ in range(int(df.iters)):
             corr = lookup(pyramid, (base + flow).detach(), int(df.corr_radius))
-            h, delta, conf = self.update(h, ctx, corr, flow.detach())
+            h, delta, conf, mask = self.update(h, ctx, corr, flow.detach())
             flow = flow.detach() + delta  # RAFT: the coordinates are detached between updates
             flows.append(flow)
             confs.append(conf)
+            if mask is not None:
+                ups.append(convex_upsample(flow, mask, self.up))
         out = {"flows": torch.stack(flows), "conf_logits": torch.stack(confs), "conf_logit": conf,
                "desc_grd": F.normalize(f_grd, dim=1), "desc_sat": F.normalize(f_sat, dim=1),
                "match_logits": pyramid[0].reshape(b, n * n, -1).transpose(1, 2)}  # [B, Ns, Ng]
+        if ups:
+            out["flows_up"] = torch.stack(ups)
         if self.geosem:  # the semantic head on the maps RAFT correlates
             out["sem_logits_grd"], out["sem_logits_sat"] = self.semantic(f_grd), self.semantic(f_sat)
         return out
@@ -429,53 +526,80 @@ class DenseFlow(nn.Module):
             pred = self.estimate(bev, sat)
             pred.update(extra)
             pred["valid_sat"] = torch.ones(bev.shape[0], n, n, dtype=torch.bool, device=bev.device)
+            if self.extent == "tile":  # per-sample ground cells (geosem.pose.predict.match_context)
+                pred["xy_grd"] = self.ground_cells_m(batch, n, bev.shape[0], bev.device)
         return pred
 
     # ------------------------------------------------------ loss and pose
     def confidence(self, pred: dict) -> torch.Tensor:
-        """Procrustes weights ``[B, n*n]``: sigmoid confidence on valid ground cells (GS-DenseFlow:
-        times the unnormalised geometric mass ``sum_k j``)."""
-        c = torch.sigmoid(require(pred, "conf_logit", "pred").float()).flatten(1)
+        """Procrustes weights ``[B, n*n]`` of the BEV cells: sigmoid confidence on valid ground cells
+        (GS-DenseFlow: times the unnormalised geometric mass ``sum_k j``)."""
+        return self.cell_confidence(pred, require(pred, "conf_logit", "pred")).flatten(1)
+
+    def cell_confidence(self, pred: dict, conf_logit: torch.Tensor) -> torch.Tensor:
+        """``[B, 1, n, n]``: ``sigmoid(conf_logit) * valid_grd`` (GS-DenseFlow: ``* mass_grd``), the
+        masked confidence DenseFlow's RAFT returns (``delta_conf * mask``) before upsampling."""
+        c = torch.sigmoid(conf_logit.float())
         if self.geosem:
-            c = c * require(pred, "mass_grd", "pred").float().flatten(1)
-        return c * require(pred, "valid_grd", "pred").flatten(1).float()
+            c = c * require(pred, "mass_grd", "pred").float()[:, None]
+        return c * require(pred, "valid_grd", "pred")[:, None].float()
+
+    def fine(self, pred: dict) -> tuple[torch.Tensor, int]:
+        """The flows the losses and the pose fit read: ``flows_up`` (``upsample > 1``) or ``flows``, and
+        their cells per side."""
+        flows = pred["flows_up"] if "flows_up" in pred else require(pred, "flows", "pred")
+        return flows, flows.shape[-1]
 
     def solve(self, pred: dict, batch: dict) -> tuple[SE2, torch.Tensor]:
-        """Confidence-weighted Procrustes of the final flow: ``(T_sat_from_grd, ok [B])``."""
-        flow = require(pred, "flows", "pred")[-1].float()
+        """DenseFlow's confidence-weighted least squares of the final (upsampled) flow:
+        ``(T_sat_from_grd, ok [B])``. Weights: the masked cell confidence upsampled bilinearly to the
+        flow's resolution; ``pose_weighting: c2`` weights the cross-covariance by their square."""
+        flows, nf = self.fine(pred)
+        flow = flows[-1].float()
         b = flow.shape[0]
-        xy_grd = self.grid.cell_centres_m().reshape(1, -1, 2).to(flow.device).expand(b, -1, -1)
-        return weighted_procrustes(xy_grd, flow_to_sat_metres(flow, batch), self.confidence(pred))
+        c = upsample_cells(self.cell_confidence(pred, require(pred, "conf_logit", "pred")), nf).flatten(1)
+        xy_grd = self.ground_cells_m(batch, nf, b, flow.device)
+        cov = c * c if str(self.df.pose_weighting) == "c2" else None
+        return weighted_procrustes(xy_grd, flow_to_sat_metres(flow, batch), c, cov=cov)
 
     def loss(self, pred: dict, batch: dict) -> dict[str, torch.Tensor]:
         """DenseFlow's objective (docs/model.md "DenseFlow"): ``total = flow + lambda_conf * conf +
         lambda_pose * [progress >= pose_start] * pose`` (+ GeoSem's terms for GS-DenseFlow).
 
-        ``flow`` / ``conf``: sums over the updates ``k`` of ``gamma^(K-1-k)`` x the mean L1 flow
-        error (satellite-image pixels) over valid on-tile cells / the mean of ``c z+ + (1-c) z-``,
-        ``c = sigmoid(conf_logit_k)``, ``z+- = sigmoid(+-conf_slope * z)``, ``z`` the standardised
-        per-cell error. ``pose``: ``pose_loss`` l1 = mean ``|dx| + |dy|`` (pixels) + ``|dyaw|`` (deg)
-        of the confidence-weighted Procrustes pose; vce = the virtual correspondence error.
-        ``progress``: ``batch['_progress']`` (the trainer's step / total steps; absent -> 1).
+        At the resolution of the (upsampled) flow: ``flow`` / ``conf``: sums over the updates ``k`` of
+        ``gamma^(K-1-k)`` x the mean L1 flow error per component (satellite-image pixels) over the
+        loss cells / the mean of ``c z+ + (1-c) z-``, ``c`` the masked confidence of update ``k``
+        upsampled, ``z+- = sigmoid(+-conf_slope * z)``, ``z`` the standardised per-cell error. Loss
+        cells (``loss_cells``): ``projected`` (DenseFlow's): the cells inside the upsampled projection
+        mask ``valid_grd``, whether or not their target lies on the tile; ``on_tile`` (non-paper):
+        also their target on the tile. ``pose``: ``pose_loss`` l1 = mean ``|dx| + |dy|`` (pixels) +
+        ``|dyaw|`` (deg) of :meth:`solve`; vce = the virtual correspondence error. ``progress``:
+        ``batch['_progress']`` (the trainer's step / total steps; absent -> 1).
         """
         from geosem.losses.reduce import pooled_ratio
 
         pred = to_fp32(pred)
-        flows = require(pred, "flows", "pred")
+        flows, nf = self.fine(pred)
         df = self.df
         with fp32_region(flows.device):
-            target, on_tile = gt_flow(batch, self.grid, flows.shape[-1], flows.device)
-            px_per_cell = sat_canvas(batch).width / flows.shape[-1]  # flow errors in image pixels
-            mask = on_tile & pred["valid_grd"].bool()
+            b = flows.shape[1]
+            xy_grd = self.ground_cells_m(batch, nf, b, flows.device)
+            target, on_tile = gt_flow(batch, self.grid, nf, flows.device, xy_grd)
+            px_per_cell = sat_canvas(batch).width / nf  # flow errors in image pixels
+            valid = require(pred, "valid_grd", "pred")[:, None].float()
+            mask = upsample_cells(valid, nf)[:, 0] > 0  # DenseFlow: bilinear mask, any overlap counts
+            if str(df.loss_cells) == "on_tile":
+                mask = mask & on_tile
             confs = pred.get("conf_logits", pred["conf_logit"][None].expand(len(flows), -1, -1, -1, -1))
             k = flows.shape[0]
             flow_loss, conf_loss = flows.new_zeros(()), flows.new_zeros(())
             for i in range(k):
                 w = float(df.gamma) ** (k - 1 - i)
-                err = (flows[i] - target).abs().sum(1) * px_per_cell  # [B, n, n]
+                err = (flows[i] - target).abs().sum(1) * px_per_cell  # [B, nf, nf]
                 flow_loss = flow_loss + w * pooled_ratio((err * mask).sum(), 2 * mask.sum())
+                c = upsample_cells(self.cell_confidence(pred, confs[i]), nf)[:, 0]
                 conf_loss = conf_loss + w * pooled_ratio(
-                    confidence_term(err, confs[i][:, 0], mask, float(df.conf_slope)), mask.sum())
+                    confidence_term(err, c, mask, float(df.conf_slope)), mask.sum())
             T_hat, ok = self.solve(pred, batch)
             T_gt = SE2.from_yaw_t(batch["gt_yaw_deg"], batch["gt_xy_m"]).to(flows.device)
             pose = self.pose_term(T_hat, T_gt, ok, batch)
@@ -531,9 +655,11 @@ class DenseFlow(nn.Module):
                 return self.solve(pred, batch)
             from geosem.pose.ransac import ransac_pose
 
+            # on the BEV cells' final flow: the diagonal P of the upsampled flow (f n)^2 x (f n)^2 would
+            # not fit (docs/model.md "DenseFlow")
             flow = pred["flows"][-1]
             b = flow.shape[0]
-            xy_grd = self.grid.cell_centres_m().reshape(1, -1, 2).to(flow.device).expand(b, -1, -1)
+            xy_grd = self.ground_cells_m(batch, flow.shape[-1], b, flow.device)
             c = self.confidence(pred)
             P = torch.diag_embed(c / c.sum(-1, keepdim=True).clamp_min(1e-12))  # one-to-one matches
             e = self.cfg.eval

@@ -66,7 +66,19 @@ class Lifter(nn.Module):
         self._pano_cache: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
 
     # ---------------------------------------------------------------- grids
-    def grid_for(self, batch: dict, feat_hw: tuple[int, int], batch_size: int) -> LiftGrid:
+    def grid_for(self, batch: dict, feat_hw: tuple[int, int], batch_size: int,
+                 xy_scale: torch.Tensor | None = None) -> LiftGrid:
+        """Where every query samples the map. ``xy_scale [B]`` (optional): per-sample factor on the
+        queries' horizontal ``(x, y)`` (heights unchanged), for a grid whose metric extent follows
+        each sample's tile (DenseFlow's ``model.denseflow.extent: tile``); such grids are not cached."""
+        if xy_scale is not None:
+            s = xy_scale.reshape(-1, 1, 1, 1, 1).to(self.queries)
+            q = torch.cat([self.queries[None, ..., :2] * s, self.queries[None, ..., 2:].expand(
+                len(s), -1, -1, -1, -1)], dim=-1)  # [B, n, n, n_z, 3]
+            if batch_camera(batch) == "equirect":
+                grid, valid = self._pano_project(q, feat_hw)
+                return LiftGrid(grid, valid, True)
+            return self._pinhole_grid(batch, feat_hw, q)
         if batch_camera(batch) == "equirect":
             grid, valid = self._pano_grid(feat_hw)
             return LiftGrid(grid.expand(batch_size, -1, -1, -1), valid.expand(batch_size, -1, -1, -1), True)
@@ -75,24 +87,28 @@ class Lifter(nn.Module):
     def _pano_grid(self, feat_hw: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
         key = (feat_hw, self.queries.device)
         if key not in self._pano_cache:
-            n, n_z = self.bev.n, self.bev.n_z
-            uv, valid = EquirectCamera.project(self.queries.float())
-            w = feat_hw[1]
-            u = wrap_u(uv[..., 0]) * w / (w + 2)  # onto the map padded by one column each side
-            grid = torch.stack([u, uv[..., 1]], dim=-1).reshape(1, n * n, n_z, 2)
-            self._pano_cache[key] = (grid.contiguous(), valid[None])
+            grid, valid = self._pano_project(self.queries[None].float(), feat_hw)
+            self._pano_cache[key] = (grid.contiguous(), valid)
         return self._pano_cache[key]
 
-    def _pinhole_grid(self, batch: dict, feat_hw: tuple[int, int]) -> LiftGrid:
+    def _pano_project(self, q: torch.Tensor, feat_hw: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Queries ``[B, n, n, n_z, 3]`` -> padded-map grid ``[B, n*n, n_z, 2]``, valid ``[B, n, n, n_z]``."""
+        b, n, n_z = q.shape[0], self.bev.n, self.bev.n_z
+        uv, valid = EquirectCamera.project(q.float())
+        w = feat_hw[1]
+        u = wrap_u(uv[..., 0]) * w / (w + 2)  # onto the map padded by one column each side
+        return torch.stack([u, uv[..., 1]], dim=-1).reshape(b, n * n, n_z, 2), valid
+
+    def _pinhole_grid(self, batch: dict, feat_hw: tuple[int, int], q: torch.Tensor | None = None) -> LiftGrid:
         K = batch.get("K")
         if K is None:
             raise ValueError("pinhole batches need batch['K'] [B, 3, 3] (intrinsics at the grd size)")
         img_h, img_w = batch["grd"].shape[-2:]
         n, n_z = self.bev.n, self.bev.n_z
         grids, valids = [], []
-        for K_b in K.float():
+        for i, K_b in enumerate(K.float()):
             cam = PinholeCamera(K_b, int(img_h), int(img_w)).scaled(*feat_hw)
-            uv, valid = cam.project(self.queries.float())
+            uv, valid = cam.project((self.queries if q is None else q[i]).float())
             g = torch.where(valid[..., None], cam.to_normalised(uv), torch.full_like(uv, -3.0))
             grids.append(g.reshape(n * n, n_z, 2))
             valids.append(valid)

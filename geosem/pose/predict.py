@@ -70,7 +70,8 @@ class MatchContext:
 
 
 def match_context(pred, batch, cfg) -> MatchContext:
-    """Logits, ``P`` and cell coordinates of a batch (FP32)."""
+    """Logits, ``P`` and cell coordinates of a batch (FP32). ``pred["xy_grd"] [B, Ng, 2]``, when a
+    back end gives it, replaces ``model.grid``'s ground cell centres."""
     desc_sat = require(pred, "desc_sat", "pred").float()
     desc_grd = require(pred, "desc_grd", "pred").float()
     b, _, n_sat, _ = desc_sat.shape
@@ -87,7 +88,10 @@ def match_context(pred, batch, cfg) -> MatchContext:
     db_s, db_g = pred.get("dustbin_sat"), pred.get("dustbin_grd")
     P = dual_softmax(logits, valid_sat, valid_grd, require(pred, "dustbin", "pred").float(),
                      None if db_s is None else db_s.float(), None if db_g is None else db_g.float())
-    xy_grd = grid.cell_centres_m().reshape(1, -1, 2).to(logits.device).expand(b, -1, -1)
+    if "xy_grd" in pred:  # per-sample ground cells (DenseFlow's model.denseflow.extent: tile)
+        xy_grd = pred["xy_grd"].float().reshape(b, -1, 2)
+    else:
+        xy_grd = grid.cell_centres_m().reshape(1, -1, 2).to(logits.device).expand(b, -1, -1)
     mass = pred.get("mass_grd")
     mass = None if mass is None else mass.float().reshape(b, -1)
     return MatchContext(logits, P, valid_sat, valid_grd, sat_cell_centres(batch, n_sat), xy_grd,

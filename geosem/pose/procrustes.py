@@ -11,6 +11,11 @@ rotation ``R(yaw) = [[cos, sin], [-sin, cos]]``,
 so ``yaw = atan2(b, a)``, i.e. ``(cos, sin) = (a, b) / hypot(a, b)`` (used directly, which keeps
 ``R`` exactly orthonormal and is smooth across yaw = +-180), and ``t = s_bar - R g_bar``.
 
+``cov`` (optional, DenseFlow's least squares): weights of the rotation terms ``a, b`` apart from
+the centroid weights ``c``; DenseFlow's code centres with ``c`` and multiplies both centred point
+sets by ``c`` before forming the cross-covariance, i.e. ``cov = c^2``. ``t = s_bar - R g_bar``
+is then no longer the minimiser of one weighted sum, but exactly what that code computes.
+
 Validity per sample: total weight ``W > eps`` and ``hypot(a, b) / W > min_spread`` (m^2; zero
 when all points coincide, where the rotation is undefined; collinear points are fine). Invalid
 samples get the identity and ``ok = False``; every division uses a safe denominator selected
@@ -25,11 +30,12 @@ from geosem.geometry import SE2
 
 
 def cross_covariance_terms(
-    g: torch.Tensor, s: torch.Tensor, c: torch.Tensor, eps: float = 1e-10
+    g: torch.Tensor, s: torch.Tensor, c: torch.Tensor, eps: float = 1e-10, cov: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, ...]:
     """Weighted centroids and rotation terms: ``g_bar [..., 2]``, ``s_bar [..., 2]``, ``a, b, W [...]``.
 
-    ``g``, ``s``: ``[..., N, 2]``; ``c``: ``[..., N]``. ``W`` is the total weight.
+    ``g``, ``s``: ``[..., N, 2]``; ``c``: ``[..., N]``; ``cov`` (``[..., N]``, default ``c``): the
+    weights of ``a, b``. ``W`` is the total weight ``sum c``.
     """
     w_tot = c.sum(-1)
     w_safe = torch.where(w_tot > eps, w_tot, torch.ones_like(w_tot))
@@ -38,19 +44,22 @@ def cross_covariance_terms(
     sbx, sby = (c * sx).sum(-1) / w_safe, (c * sy).sum(-1) / w_safe
     gx, gy = gx - gbx[..., None], gy - gby[..., None]
     sx, sy = sx - sbx[..., None], sy - sby[..., None]
-    a = (c * (sx * gx + sy * gy)).sum(-1)
-    b = (c * (sx * gy - sy * gx)).sum(-1)
+    cw = c if cov is None else cov
+    a = (cw * (sx * gx + sy * gy)).sum(-1)
+    b = (cw * (sx * gy - sy * gx)).sum(-1)
     return torch.stack([gbx, gby], -1), torch.stack([sbx, sby], -1), a, b, w_tot
 
 
 def procrustes_rt(
-    g: torch.Tensor, s: torch.Tensor, c: torch.Tensor, eps: float = 1e-10, min_spread: float = 1e-6
+    g: torch.Tensor, s: torch.Tensor, c: torch.Tensor, eps: float = 1e-10, min_spread: float = 1e-6,
+    cov: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Batched solver over any leading dims: ``R [..., 2, 2]``, ``t [..., 2]``, ``ok [...]``."""
-    g_bar, s_bar, a, b, w_tot = cross_covariance_terms(g, s, c, eps)
+    g_bar, s_bar, a, b, w_tot = cross_covariance_terms(g, s, c, eps, cov)
     r2 = a * a + b * b
-    w_safe = torch.where(w_tot > eps, w_tot, torch.ones_like(w_tot))
-    ok = (w_tot > eps) & (r2 > (min_spread * w_safe) ** 2)
+    w_cov = w_tot if cov is None else cov.sum(-1)  # the spread test in the units of a, b
+    w_safe = torch.where(w_cov > eps, w_cov, torch.ones_like(w_cov))
+    ok = (w_tot > eps) & (w_cov > eps) & (r2 > (min_spread * w_safe) ** 2)
     r = torch.sqrt(torch.where(ok, r2, torch.ones_like(r2)))
     cos = torch.where(ok, a, torch.ones_like(a)) / r
     sin = torch.where(ok, b, torch.zeros_like(b)) / r
@@ -61,9 +70,11 @@ def procrustes_rt(
 
 
 def weighted_procrustes(
-    g: torch.Tensor, s: torch.Tensor, c: torch.Tensor, eps: float = 1e-10, min_spread: float = 1e-6
+    g: torch.Tensor, s: torch.Tensor, c: torch.Tensor, eps: float = 1e-10, min_spread: float = 1e-6,
+    cov: torch.Tensor | None = None,
 ) -> tuple[SE2, torch.Tensor]:
-    """``T_sat_from_grd`` minimising ``sum c ||s - T(g)||^2``: ``g, s [B, N, 2]``, ``c [B, N]``.
+    """``T_sat_from_grd`` minimising ``sum c ||s - T(g)||^2``: ``g, s [B, N, 2]``, ``c [B, N]``
+    (``cov [B, N]``: other weights of the rotation terms, module docstring).
 
     Returns the :class:`SE2` batch and ``ok [B]`` (invalid samples: identity).
     """
@@ -72,5 +83,8 @@ def weighted_procrustes(
             f"weighted_procrustes: expected g, s [B, N, 2] and c [B, N]; got g {tuple(g.shape)}, "
             f"s {tuple(s.shape)}, c {tuple(c.shape)}"
         )
-    R, t, ok = procrustes_rt(g.float(), s.float(), c.float(), eps, min_spread)
+    if cov is not None and cov.shape != c.shape:
+        raise ValueError(f"weighted_procrustes: cov must have c's shape {tuple(c.shape)}, got {tuple(cov.shape)}")
+    R, t, ok = procrustes_rt(g.float(), s.float(), c.float(), eps, min_spread,
+                             None if cov is None else cov.float())
     return SE2(R, t), ok

@@ -182,14 +182,64 @@ class Indexed(torch.utils.data.Dataset):
 
 
 def build_optimizer(cfg, model: torch.nn.Module) -> torch.optim.Optimizer:
+    """Adam (``train.protocol: shared``) or AdamW with eps 1e-8 (``denseflow``, DenseFlow's
+    ``fetch_optimizer``) over the trainable parameters."""
     params = [p for p in model.parameters() if p.requires_grad]
     if not params:
         raise ValueError("the model has no trainable parameters")
     betas = tuple(float(b) for b in cfg.train.betas)
+    if str(cfg.train.protocol) == "denseflow":
+        return torch.optim.AdamW(params, lr=cfg.train.lr, betas=betas, weight_decay=cfg.train.weight_decay,
+                                 eps=1e-8)
     return torch.optim.Adam(params, lr=cfg.train.lr, betas=betas, weight_decay=cfg.train.weight_decay)
 
 
-def build_scheduler(cfg, optimizer, total_steps: int):
+def restart_step(cfg, total_steps: int) -> int:
+    """``train.protocol: denseflow``: the step at which the pose phase starts, where DenseFlow builds a
+    new optimiser and scheduler: the first ``s`` with ``s / total >= model.denseflow.pose_start`` (the
+    test the model's pose switch makes on ``batch['_progress']``); ``total_steps`` when never."""
+    start = float(cfg.model.denseflow.pose_start)
+    total = max(1, int(total_steps))
+    s = max(0, math.ceil(start * total) - 1)
+    while s < total and s / total < start:
+        s += 1
+    return s
+
+
+def phase_steps(cfg, total_steps: int, phase: int) -> int:
+    """Optimizer steps of protocol-denseflow phase ``phase`` (0: before the pose term, 1: after)."""
+    r = restart_step(cfg, total_steps)
+    return r if phase == 0 else int(total_steps) - r
+
+
+def check_protocol(cfg) -> None:
+    """Refuse settings ``train.protocol: denseflow`` would silently ignore."""
+    t = cfg.train
+    if str(t.protocol) != "denseflow":
+        return
+    if str(t.lr_schedule) != "constant" or int(t.warmup_steps) != 0:
+        raise ValueError(f"train.protocol=denseflow lays out its own OneCycle schedule: leave train.lr_schedule="
+                         f"constant and train.warmup_steps=0 (got {t.lr_schedule}, {t.warmup_steps})")
+    if str(cfg.model.backend) != "denseflow":
+        raise ValueError(f"train.protocol=denseflow restarts at model.denseflow.pose_start, the DenseFlow "
+                         f"back end's pose phase; model.backend is {cfg.model.backend}")
+    if not 0.0 < float(t.onecycle_pct) < 1.0:
+        raise ValueError(f"train.onecycle_pct must lie in (0, 1), got {t.onecycle_pct}")
+
+
+def build_scheduler(cfg, optimizer, total_steps: int, phase: int = 0):
+    """``shared``: warm-up then constant / cosine (``LambdaLR``). ``denseflow``: the OneCycle of phase
+    ``phase`` (linear, ``onecycle_pct`` warm-up, no momentum cycling: DenseFlow's ``fetch_optimizer``)
+    over ``onecycle_steps`` or, when 0, that phase's steps."""
+    if str(cfg.train.protocol) == "denseflow":
+        n = phase_steps(cfg, total_steps, phase)
+        span = int(cfg.train.onecycle_steps) or max(1, n)
+        if span < n:
+            raise ValueError(f"train.onecycle_steps={span} is shorter than phase {phase} ({n} steps); "
+                             f"set it >= {n} or 0 (the phase's own length)")
+        return torch.optim.lr_scheduler.OneCycleLR(
+            optimizer, float(cfg.train.lr), total_steps=span, pct_start=float(cfg.train.onecycle_pct),
+            anneal_strategy="linear", cycle_momentum=False)
     kind, warm = cfg.train.lr_schedule, int(cfg.train.warmup_steps)
     if kind not in ("constant", "cosine"):
         raise ValueError(f"train.lr_schedule={kind!r}; expected constant | cosine")

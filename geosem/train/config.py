@@ -12,14 +12,21 @@ class TrainConfig:
     # mixed_precision: bf16 runs the frozen-feature region in BF16 (losses / solver stay FP32);
     # fp16 is not offered (no loss scaling in the loop)
     CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {
-        "lr_schedule": ("constant", "cosine"), "mixed_precision": ("bf16", "no")}
+        "lr_schedule": ("constant", "cosine"), "mixed_precision": ("bf16", "no"),
+        "protocol": ("shared", "denseflow")}
     global_batch: int = 24  # per-device batch x processes x accumulation
     per_device_batch: int = 0  # 0 = global_batch / processes (accumulation 1)
     epochs: int = 25  # epochs (ignored when max_steps > 0)
     max_steps: int = 0  # optimizer steps; > 0 overrides epochs
-    lr: float = 1.0e-4  # Adam learning rate
-    weight_decay: float = 0.0  # Adam weight decay
-    betas: list[float] = field(default_factory=lambda: [0.9, 0.999])  # Adam betas
+    protocol: str = "shared"  # shared: Adam + lr_schedule (the paper's App. B.5) | denseflow: DenseFlow's
+    # code: AdamW(lr, weight_decay, eps 1e-8), a linear OneCycle (onecycle_pct warm-up) per phase, and a new
+    # optimiser and scheduler at model.denseflow.pose_start (epoch 25 of 40); docs/training.md
+    lr: float = 1.0e-4  # Adam learning rate (protocol denseflow: AdamW's, the OneCycle peak)
+    weight_decay: float = 0.0  # Adam weight decay (protocol denseflow: AdamW's decoupled decay)
+    betas: list[float] = field(default_factory=lambda: [0.9, 0.999])  # Adam / AdamW betas
+    onecycle_pct: float = 0.05  # protocol denseflow: warm-up share of each OneCycle (DenseFlow: 5%)
+    onecycle_steps: int = 0  # protocol denseflow: steps each OneCycle is laid out over; 0 = its phase's
+    # steps (the LR reaches 0 at the phase end); DenseFlow's code: 400100 (num_steps 40 x 10000 + 100)
     lr_schedule: str = "constant"  # constant | cosine (after warmup)
     warmup_steps: int = 0  # linear warm-up steps
     grad_clip: float = 0.0  # > 0: clip the global gradient norm

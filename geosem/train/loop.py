@@ -67,6 +67,10 @@ class Trainer:
         self._report_skipped_lines()
         self.loader = build.train_loader(cfg, self.train_set, self.plan, acc.process_index)
         self.total_steps = self._total_steps()
+        build.check_protocol(cfg)
+        if ds_plugin is not None and str(cfg.train.protocol) != "shared":
+            raise ValueError(f"train.protocol={cfg.train.protocol} restarts the optimiser mid-run, which "
+                             f"this loop does not do inside DeepSpeed's engine; use a DDP launch")
         optimizer = build.build_optimizer(cfg, model)
         self.model, self.optimizer = acc.prepare(model, optimizer)
         self.scheduler = build.build_scheduler(cfg, self.optimizer.optimizer, self.total_steps)
@@ -109,8 +113,11 @@ class Trainer:
         ck = load_checkpoint(path, self.acc.process_index)
         check_resume_config(ck["config_yaml"], self.cfg, path, extend=self.extend)
         load_model_weights(self.unwrapped, ck["model"], str(path / "model.safetensors"))
-        self.optimizer.optimizer.load_state_dict(ck["optimizer"])
         self.state = RunState.from_dict(ck["trainer"])
+        if self.state.phase:  # the pose phase's scheduler (built first: it resets the learning rate)
+            self.scheduler = build.build_scheduler(self.cfg, self.optimizer.optimizer, self.total_steps,
+                                                   self.state.phase)
+        self.optimizer.optimizer.load_state_dict(ck["optimizer"])
         self.state.last_checkpoint = str(path)
         self.scheduler.load_state_dict(self.state.scheduler)
         if self.state.processes != self.plan.processes:
@@ -195,9 +202,25 @@ class Trainer:
             bad = ["gradient"]
         return mean, bad, bool(vec[2 * n + 1] > 0)
 
+    def _maybe_restart(self) -> None:
+        """``train.protocol: denseflow``: at the pose phase's first step, DenseFlow's new optimiser
+        (the AdamW moments and step counts cleared) and a new OneCycle; ``state.phase`` records it
+        for an exact resume."""
+        if str(self.cfg.train.protocol) != "denseflow" or self.state.phase:
+            return
+        if self.state.global_step < build.restart_step(self.cfg, self.total_steps):
+            return
+        opt = self.optimizer.optimizer
+        opt.state.clear()
+        self.scheduler = build.build_scheduler(self.cfg, opt, self.total_steps, phase=1)
+        self.state.phase = 1
+        LOG.info("step %d: pose phase (model.denseflow.pose_start=%s): new AdamW state and OneCycle "
+                 "schedule (train.protocol=denseflow)", self.state.global_step, self.cfg.model.denseflow.pose_start)
+
     def _step(self, it) -> tuple[dict, list[str], bool, float, float]:
         from devices import synchronize
 
+        self._maybe_restart()
         t0 = time.perf_counter()
         data_s = 0.0
         sums: dict[str, torch.Tensor] = {}

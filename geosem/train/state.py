@@ -32,6 +32,7 @@ class RunState:
     last_checkpoint: str = ""
     last_good_checkpoint: str = ""  # the newest checkpoint saved right after a finite step
     scheduler: dict = field(default_factory=dict)
+    phase: int = 0  # train.protocol denseflow: 0 before the restart at the pose phase, 1 after
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -76,10 +77,11 @@ def check_resume_config(saved_yaml: str, cfg, where: Path, extend: bool = False)
     ]
     grown = [d for d in diffs if d.split(":", 1)[0] in EXTENDABLE and _grows(saved, cfg, d.split(":", 1)[0])]
     if extend and grown:
-        if cfg.train.lr_schedule != "constant":
-            raise ValueError(f"refusing to extend {where}: train.lr_schedule={cfg.train.lr_schedule} "
-                             f"depends on the planned number of steps ({', '.join(grown)}); only a "
-                             f"constant schedule can be extended exactly")
+        if cfg.train.lr_schedule != "constant" or str(cfg.train.get("protocol", "shared")) != "shared":
+            raise ValueError(f"refusing to extend {where}: train.lr_schedule={cfg.train.lr_schedule} / "
+                             f"train.protocol={cfg.train.get('protocol', 'shared')} depends on the planned "
+                             f"number of steps ({', '.join(grown)}); only a constant schedule of the shared "
+                             f"protocol can be extended exactly")
         diffs = [d for d in diffs if d not in grown]
     if diffs:
         hint = ("" if extend or not grown else
