@@ -24,7 +24,7 @@ TINY = {
     "model.denseflow.widths": "[8,8,16,16]", "model.denseflow.feat_dim": 16,
     "model.denseflow.hidden_dim": 16, "model.denseflow.context_dim": 8,
     "model.denseflow.corr_levels": 2, "model.denseflow.corr_radius": 2, "model.denseflow.iters": 3,
-    "model.denseflow.refine_blocks": 1, "train.mixed_precision": "no",
+    "model.denseflow.refine_blocks": 1, "train.mixed_precision": "no", "model.denseflow.init": "random",
 }
 
 
@@ -113,8 +113,8 @@ def test_confidence_term_rewards_confidence_on_low_error_cells():
     2 x sigmoid(-slope / sqrt 2) (written out)."""
     err = torch.tensor([[[1.0, 3.0]]])
     mask = torch.ones(1, 1, 2, dtype=torch.bool)
-    right = torch.tensor([[[40.0, -40.0]]])  # confident on the low-error cell
-    wrong = -right
+    right = torch.tensor([[[1.0, 0.0]]])  # confident on the low-error cell (probabilities)
+    wrong = 1 - right
     slope = 0.05
     z = 1.0 / 2**0.5
     expected = 2 * torch.sigmoid(torch.tensor(-slope * z))
@@ -216,16 +216,43 @@ def test_local_resnet_weights_load_and_bad_path_fails(tmp_path):
     state["fc.weight"] = torch.zeros(10, 16)  # torchvision extras are ignored
     path = tmp_path / "resnet18.pth"
     torch.save(state, path)
-    model = build_model(_cfg(**{"model.denseflow.weights_path": str(path),
-                                "model.denseflow.layer3_stride": 2}))
+    imagenet = {"model.denseflow.init": "imagenet", "model.denseflow.weights_path": str(path)}
+    model = build_model(_cfg(**imagenet, **{"model.denseflow.layer3_stride": 2}))
     assert torch.equal(model.enc_sat.conv1.weight, state["conv1.weight"])
     assert torch.equal(model.enc_grd.layer3[1].bn2.weight, state["layer3.1.bn2.weight"])
     # DenseFlow's stride-1 layer3 keeps its own init; the rest loads
-    model = build_model(_cfg(**{"model.denseflow.weights_path": str(path)}))
+    model = build_model(_cfg(**imagenet))
     assert torch.equal(model.enc_grd.layer2[0].conv1.weight, state["layer2.0.conv1.weight"])
     assert not torch.equal(model.enc_grd.layer3[1].bn2.weight, state["layer3.1.bn2.weight"])
     with pytest.raises(ValueError, match="weights_path"):
-        build_model(_cfg(**{"model.denseflow.weights_path": str(tmp_path / "missing.pth")}))
+        build_model(_cfg(**{**imagenet, "model.denseflow.weights_path": str(tmp_path / "missing.pth")}))
+    with pytest.raises(ValueError, match="init=random"):  # a file with the random init: ambiguous
+        build_model(_cfg(**{"model.denseflow.weights_path": str(path)}))
+
+
+def test_imagenet_init_without_weights_names_the_torchvision_file():
+    """``init: imagenet`` (the default and the paper configs') refuses an empty weights_path,
+    naming the key and torchvision's ImageNet ResNet18 file to place there."""
+    with pytest.raises(ValueError, match=r"model.denseflow.weights_path is empty.*resnet18-f37072fd\.pth"):
+        build_model(_cfg(**{"model.denseflow.init": "imagenet"}))
+
+
+def test_input_normalisation_is_the_models_and_none_by_default():
+    """``input_norm: none`` (DenseFlow's loader: [0, 1] RGB, Normalize commented out) feeds the
+    ResNets the batch as it is; ``imagenet`` standardises it inside the encoder."""
+    from geosem.models.config import DenseFlowConfig
+
+    assert DenseFlowConfig().input_norm == "none"
+    x = torch.rand(1, 3, 16, 16)
+    plain, inet = ResNetFeatures([4, 4, 4, 4], input_norm="none"), ResNetFeatures([4, 4, 4, 4], input_norm="imagenet")
+    inet.load_state_dict(plain.state_dict())
+    plain.eval(), inet.eval()
+    mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+    std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+    assert torch.allclose(inet(x), plain((x - mean) / std), atol=1e-6)
+    assert not torch.allclose(inet(x), plain(x), atol=1e-3)
+    with pytest.raises(ValueError, match="input_norm"):
+        ResNetFeatures([4, 4, 4, 4], input_norm="0-255")
 
 
 def test_resnet_batchnorm_is_global_batch_by_default_and_keeps_the_names():
@@ -288,7 +315,7 @@ def test_geosem_train_resume_is_exact_and_eval_runs(tmp_path):
 
 
 # ------------------------------------------------------------------ GS-DenseFlow (B.6.3)
-GS = {"model.denseflow.geosem": "true", "model.grid.n_z": 3, "model.radial_bins": 8,
+GS = {"model.denseflow.geosem": "true", "model.denseflow.extent": "grid", "model.grid.n_z": 3, "model.radial_bins": 8,
       "model.radial_hidden": 16, "model.vertical_hidden": 8, "model.semantic_hidden": 8}
 
 
