@@ -162,7 +162,8 @@ def _build(case: str, vitl: bool, precision: str, extra: list[str] | None = None
     path = CASES[case]  # a config name (load_config finds it)
     extra = list(extra or [])
     if case.startswith("cpu") or "denseflow" in case:
-        cfg = load_config(path, [f"train.mixed_precision={precision}", *extra])
+        init = ["model.denseflow.init=random"] if "denseflow" in case else []  # timings: no weights file
+        cfg = load_config(path, [f"train.mixed_precision={precision}", *init, *extra])
         return cfg, build_model(cfg).train()
     layers, blocks = (24, "[11, 23]") if vitl else (2, "[0, 1]")
     hf = (f"{{hidden_size: 1024, num_hidden_layers: {layers}, num_attention_heads: 16, "
@@ -282,7 +283,7 @@ def run_denseflow_case(case: str, batch_size: int, repeats: int, precision: str,
     import torch
     import torch.nn.functional as F
 
-    from geosem.models.denseflow import correlation_pyramid, identity_coords, lookup
+    from geosem.models.denseflow import convex_upsample, correlation_pyramid, identity_coords, lookup
     from geosem.models.testing import random_batch, random_targets
 
     torch.manual_seed(0)
@@ -319,12 +320,12 @@ def run_denseflow_case(case: str, batch_size: int, repeats: int, precision: str,
         flow, out = torch.zeros_like(base), []
         for _ in range(int(df.iters)):
             corr = lookup(pyr, (base + flow).detach(), int(df.corr_radius))
-            h, delta, conf = model.update(h, ctx, corr, flow.detach())
+            h, delta, conf, mask = model.update(h, ctx, corr, flow.detach())
             flow = flow.detach() + delta
-            out += [flow, conf]
+            out += [flow, conf] + ([] if mask is None else [convex_upsample(flow, mask, model.up)])
         return out
 
-    _stage(f"{int(df.iters)} GRU updates (lookup + update)", updates, repeats, res)
+    _stage(f"{int(df.iters)} GRU updates (lookup + update + {model.up}x convex upsampling)", updates, repeats, res)
     if model.geosem:
         _stage("semantic head (both)", lambda: [model.semantic(fg), model.semantic(fs)], repeats, res)
     pred = _detach(model(batch))

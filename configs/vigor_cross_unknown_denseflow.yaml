@@ -39,6 +39,8 @@ model:
     layer3_stride: 1  # DenseFlow's layer3 (stride 8 features)
     init: imagenet  # DenseFlow's ImageNet ResNet18 layers: training refuses to start without weights_path
     weights_path: ""  # REQUIRED: local torchvision resnet18-f37072fd.pth (ImageNet; layer3 not loaded)
+    raft_path: ""  # DenseFlow's op_flow/raft-kitti.pth (their repository) for their estimator init;
+    # "" = the estimator from the seeded init (the one remaining difference in initialisation)
     init_seed: 0  # the layers the file does not hold (stride-1 layer3, the estimator)
     input_norm: none  # [0, 1] RGB, as DenseFlow's loader (its Normalize is commented out)
     extent: tile  # the BEV covers each sample's tile (64 cells of 8 px at the city's metres per pixel)

@@ -362,3 +362,39 @@ def test_cpu_sized_denseflow_configs_train_two_steps(name, synth_root, tmp_path)
     assert weights and all(torch.isfinite(v).all() for v in weights.values() if v.is_floating_point())
     log = (tmp_path / name / "train.log").read_text()
     assert "step 2/2" in log
+
+
+def test_raft_update_block_loads_as_denseflows_non_strict_load(tmp_path):
+    """``raft_path``: RAFT's ``module.update_block.*`` names land on our update block (motion encoder,
+    separable GRU, flow head, upsampling mask); RAFT's own feature / context encoders are ignored, the
+    confidence head (DenseFlow's, not in raft-kitti.pth) keeps its init; a shape mismatch names the key."""
+    from geosem.models.denseflow import RAFT_UPDATE_NAMES, ResNetFeatures
+
+    resnet = tmp_path / "resnet18.pth"
+    torch.save(ResNetFeatures([8, 8, 16, 16], 2).state_dict(), resnet)
+    base = build_model(_cfg())
+    own = base.update.state_dict()
+    raft = {"module.fnet.conv1.weight": torch.zeros(64, 3, 7, 7)}
+    for theirs, ours in RAFT_UPDATE_NAMES.items():
+        if theirs.startswith("flow_conf"):
+            continue
+        for leaf in ("weight", "bias"):
+            raft[f"module.update_block.{theirs}.{leaf}"] = own[f"{ours}.{leaf}"] + 0.25
+    path = tmp_path / "raft-kitti.pth"
+    torch.save(raft, path)
+    over = {"model.denseflow.init": "imagenet", "model.denseflow.weights_path": str(resnet),
+            "model.denseflow.raft_path": str(path)}
+    model = build_model(_cfg(**over))
+    u = model.update
+    assert torch.equal(u.enc_corr[0].weight, own["enc_corr.0.weight"] + 0.25)
+    assert torch.equal(u.gru.vertical.convq.bias, own["gru.vertical.convq.bias"] + 0.25)
+    assert torch.equal(u.mask_head[2].weight, own["mask_head.2.weight"] + 0.25)
+    assert torch.equal(u.conf_head[0].weight, own["conf_head.0.weight"])  # not in the file: init
+    bad = dict(raft)
+    bad["module.update_block.flow_head.conv2.weight"] = torch.zeros(3, 32, 3, 3)
+    torch.save(bad, path)
+    with pytest.raises(ValueError, match="flow_head.conv2.weight"):
+        build_model(_cfg(**over))
+    torch.save({"module.fnet.conv1.weight": torch.zeros(1)}, path)
+    with pytest.raises(ValueError, match="no RAFT update block"):
+        build_model(_cfg(**over))

@@ -61,8 +61,8 @@ def test_paper_config(name):
 
 @pytest.mark.parametrize("area", ["cross", "same"])
 def test_paper_denseflow_configs(area):
-    """DenseFlow rows of Table 1: the denseflow back end at DenseFlow's VIGOR sizes and objective
-    (zexianghui/DenseFlow_localization, docs/model.md), under the shared protocol."""
+    """DenseFlow rows of Table 1 (the published baseline): the denseflow back end at DenseFlow's VIGOR
+    sizes, objective and protocol (zexianghui/DenseFlow_localization, docs/model.md)."""
     cfg = load_config(CONFIGS / f"vigor_{area}_unknown_denseflow.yaml")
     df = cfg.model.denseflow
     assert (cfg.data.dataset, cfg.data.area, cfg.data.orientation, cfg.model.backend) == (
@@ -73,9 +73,20 @@ def test_paper_denseflow_configs(area):
     assert (df.hidden_dim, df.context_dim, df.corr_levels, df.corr_radius, df.iters) == (128, 128, 4, 4, 12)
     assert (df.gamma, df.lambda_conf, df.conf_slope, df.pose_loss, df.lambda_pose, df.pose_start) == (
         0.8, 100.0, 0.05, "l1", 500.0, 0.625)
+    # issue 25: ImageNet ResNets, [0, 1] input, the tile's extent, 8x convex upsampling to 512 px,
+    # projected loss cells, the c^2 least squares
+    assert (df.init, df.input_norm, df.extent, df.upsample, df.loss_cells, df.pose_weighting) == (
+        "imagenet", "none", "tile", 8, "projected", "c2")
+    assert cfg.model.grid.n * df.upsample == cfg.data.sat_size[0]
     assert cfg.train.grad_clip == 1.0
     assert not (cfg.loss.geometry or cfg.loss.semantic or cfg.loss.hard_negative)
-    assert (cfg.train.global_batch, cfg.train.lr, cfg.train.weight_decay, cfg.run.seed) == (24, 1e-4, 0.0, 0)
+    # DenseFlow's protocol: AdamW 2e-5, wd 5e-5, OneCycle 5 % over 400100 steps, restart at epoch 25
+    # of 40, batch 16, FP32
+    t = cfg.train
+    assert (t.protocol, t.lr, t.weight_decay, t.onecycle_pct, t.onecycle_steps) == (
+        "denseflow", 2e-5, 5e-5, 0.05, 400100)
+    assert (t.global_batch, t.epochs, t.mixed_precision, t.lr_schedule, cfg.run.seed) == (16, 40, "no", "constant", 0)
+    assert df.pose_start * t.epochs == 25
 
 
 @pytest.mark.parametrize("area", ["cross", "same"])
@@ -87,3 +98,8 @@ def test_paper_gs_denseflow_configs(area):
     assert (m.grid.n, m.grid.n_z, m.denseflow.feat_dim, m.semantic_hidden) == (64, 11, 256, 64)
     assert cfg.loss.geometry and cfg.loss.semantic and cfg.loss.hard_negative
     assert (cfg.loss.lambda_g, cfg.loss.lambda_s, cfg.loss.lambda_h) == (1.0, 1.0, 1.0)
+    # the paper's shared protocol (App. B.5; B.6.3 departs only in the objective), GeoSem's metric grid
+    t, df = cfg.train, m.denseflow
+    assert (t.protocol, t.lr, t.weight_decay, t.global_batch, t.epochs, t.mixed_precision) == (
+        "shared", 1e-4, 0.0, 24, 25, "bf16")
+    assert (df.extent, m.grid.extent, df.init, df.upsample, df.pose_weighting) == ("grid", 35.5, "imagenet", 8, "c2")

@@ -35,7 +35,7 @@ FG2 = ["model.projector=fg2", "model.proj_dims=[16]", "model.proj_attn_layers=1"
        "model.proj_norm=global_batch"]  # FG^2's projector (BatchNorm) at tiny widths
 DENSEFLOW = ["model.backend=denseflow", *(f"model.denseflow.{k}" for k in (
     "widths=[8,8,16,16]", "feat_dim=16", "hidden_dim=16", "context_dim=8", "corr_levels=2", "corr_radius=2",
-    "iters=2", "refine_blocks=1", "norm=global_batch", "pose_start=0"))]
+    "iters=2", "refine_blocks=1", "norm=global_batch", "pose_start=0", "init=random", "upsample=2"))]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "ACCELERATE_USE_CPU": "1",
        "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
 

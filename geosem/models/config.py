@@ -121,7 +121,10 @@ class DenseFlowConfig:
     # random init only (the synthetic / CPU configs and tests; not DenseFlow)
     weights_path: str = ""  # init imagenet: local torchvision- or timm-format ResNet18 state dict
     # (with layer3_stride 1 its layer3 is not loaded: DenseFlow's own stride-1 layer3 starts from init)
-    init_seed: int = 0  # seed of the random init (every layer not loaded from weights_path)
+    raft_path: str = ""  # init imagenet, optional: a local RAFT state dict (DenseFlow's op_flow/raft-kitti.pth)
+    # whose update block (motion encoder, GRU, flow head, upsampling mask) DenseFlow's code loads
+    # non-strictly; "" = those layers from the seeded init (differs from DenseFlow's code)
+    init_seed: int = 0  # seed of the random init (every layer not loaded from weights_path / raft_path)
     input_norm: str = "none"  # what the ResNets do to the [0, 1] RGB input: none (DenseFlow's loader:
     # ToTensor, its Normalize commented out) | imagenet (ImageNet mean / std)
     extent: str = "tile"  # tile: the n x n BEV covers each sample's satellite tile (cells of W/n pixels,

@@ -302,6 +302,51 @@ def upsample_cells(x: torch.Tensor, size: int) -> torch.Tensor:
     return F.interpolate(x, size=(size, size), mode="bilinear", align_corners=True)
 
 
+# RAFT's update-block names (princeton-vl/RAFT core/update.py, kept by DenseFlow's op_flow/update.py)
+# -> ours; DenseFlow's code loads raft-kitti.pth non-strictly, so these are the layers it initialises
+RAFT_UPDATE_NAMES = {
+    "encoder.convc1": "enc_corr.0", "encoder.convc2": "enc_corr.2", "encoder.convf1": "enc_flow.0",
+    "encoder.convf2": "enc_flow.2", "encoder.conv": "enc_out",
+    **{f"gru.conv{g}{i}": f"gru.{part}.conv{g}" for g in "zrq" for i, part in ((1, "horizontal"), (2, "vertical"))},
+    "flow_head.conv1": "flow_head.0", "flow_head.conv2": "flow_head.2",
+    "mask.0": "mask_head.0", "mask.2": "mask_head.2",
+    # DenseFlow's own confidence head (in its checkpoints, not in raft-kitti.pth)
+    "flow_conf.conv1": "conf_head.0", "flow_conf.conv2": "conf_head.2", "flow_conf.conv3": "conf_head.3",
+    "flow_conf.conv4": "conf_head.4",
+}
+
+
+def load_raft_update(update: UpdateBlock, path: str) -> list[str]:
+    """Load the update block of a local RAFT state dict (``raft-kitti.pth``: ``module.update_block.*``)
+    into ``update``, as DenseFlow's ``load_state_dict(..., strict=False)`` does: every RAFT layer of
+    ours that the file holds is loaded (a shape mismatch is an error naming the layer); the rest keep
+    their init. Returns the names loaded. The feature / context encoders of RAFT are not DenseFlow's
+    (``fnet1`` / ``cnet1`` are new networks) and are ignored."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"model.denseflow.raft_path: no file at {path}")
+    state = torch.load(p, map_location="cpu", weights_only=True)
+    state = state.get("state_dict", state)
+    state = {k.removeprefix("module."): v for k, v in state.items()}
+    own = update.state_dict()
+    loaded: dict[str, torch.Tensor] = {}
+    for theirs, ours in RAFT_UPDATE_NAMES.items():
+        for leaf in ("weight", "bias"):
+            key = f"update_block.{theirs}.{leaf}"
+            if key not in state or f"{ours}.{leaf}" not in own:
+                continue
+            if state[key].shape != own[f"{ours}.{leaf}"].shape:
+                raise ValueError(f"model.denseflow.raft_path {path}: {key} is {tuple(state[key].shape)}, ours "
+                                 f"update.{ours}.{leaf} is {tuple(own[f'{ours}.{leaf}'].shape)} (RAFT's sizes: "
+                                 "hidden_dim 128, context_dim 128, corr_levels 4, corr_radius 4, upsample 8)")
+            loaded[f"{ours}.{leaf}"] = state[key]
+    if not any(k.startswith("enc_corr.") for k in loaded):
+        raise ValueError(f"model.denseflow.raft_path {path}: no RAFT update block in it (expected keys "
+                         f"[module.]update_block.encoder.convc1.weight, ...)")
+    update.load_state_dict(loaded, strict=False)
+    return sorted(loaded)
+
+
 # ------------------------------------------------------------------ geometry helpers
 def identity_coords(b: int, n: int, device) -> torch.Tensor:
     """``[B, 2, n, n]``: cell ``(i, j)`` -> ``(col, row) = (j, i)``."""
@@ -403,10 +448,14 @@ class DenseFlow(nn.Module):
             )
 
     def _load_init(self, df: Any) -> None:
-        """``init: imagenet``: both ResNets from the local torchvision ImageNet ResNet18 file (required);
-        ``init: random``: the seeded init only (synthetic / CPU configs, tests; not DenseFlow's)."""
+        """``init: imagenet``: both ResNets from the local torchvision ImageNet ResNet18 file (required)
+        and, with ``raft_path``, the update block from RAFT's KITTI weights (DenseFlow's
+        ``raft-kitti.pth``); ``init: random``: the seeded init only (synthetic / CPU configs, tests)."""
         path = str(df.weights_path)
         if str(df.init) == "random":
+            if str(df.raft_path):
+                raise ValueError(f"model.denseflow.raft_path={df.raft_path} with model.denseflow.init=random: "
+                                 f"set init=imagenet to load the published initialisation")
             if path:
                 raise ValueError(f"model.denseflow.weights_path={path} with model.denseflow.init=random: "
                                  f"set init=imagenet to load it, or weights_path='' for the random init")
@@ -420,6 +469,8 @@ class DenseFlow(nn.Module):
                 "model.denseflow.init=random trains from a seeded random init instead (not DenseFlow)")
         self.enc_grd.load_local(path)
         self.enc_sat.load_local(path)
+        if str(df.raft_path):  # DenseFlow's code: raft-kitti.pth into the estimator, non-strictly
+            load_raft_update(self.update, str(df.raft_path))
 
     def _build(self) -> None:
         """Both views' ResNets, the shared feature network, the context network, the update block."""
