@@ -325,7 +325,8 @@ def run_denseflow_case(case: str, batch_size: int, repeats: int, precision: str,
             out += [flow, conf] + ([] if mask is None else [convex_upsample(flow, mask, model.up)])
         return out
 
-    _stage(f"{int(df.iters)} GRU updates (lookup + update + {model.up}x convex upsampling)", updates, repeats, res)
+    _stage(f"{int(df.iters)} GRU updates (lookup + update + {model.up}x convex upsampling)", updates,
+           repeats, res)
     if model.geosem:
         _stage("semantic head (both)", lambda: [model.semantic(fg), model.semantic(fs)], repeats, res)
     pred = _detach(model(batch))

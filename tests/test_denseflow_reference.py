@@ -168,7 +168,8 @@ def _denseflow_least_squares(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor):
 def test_c2_least_squares_is_denseflows():
     torch.manual_seed(0)
     g = torch.randn(3, 200, 2, dtype=torch.float64) * 10
-    T = SE2.from_yaw_t(torch.tensor([30.0, -120.0, 175.0]), torch.tensor([[1.0, -2.0], [0.5, 3.0], [-4.0, 0.0]]))
+    T = SE2.from_yaw_t(torch.tensor([30.0, -120.0, 175.0]),
+                       torch.tensor([[1.0, -2.0], [0.5, 3.0], [-4.0, 0.0]]))
     s = T.apply(g.float()).double() + torch.randn(3, 200, 2, dtype=torch.float64) * 1.5
     c = torch.rand(3, 200, dtype=torch.float64)
     R_ref, t_ref = _denseflow_least_squares(g, s, c)
@@ -204,7 +205,8 @@ def test_flow_and_confidence_losses_cover_projected_cells_off_the_tile_too():
     flows = target.clone()
     flows[:, :, ~on_tile[0]] += 3.0  # wrong only where the target is off the tile
     pred = {"flows": flows[None], "conf_logit": torch.zeros(1, 1, 8, 8),
-            "valid_grd": torch.ones(1, 8, 8, dtype=torch.bool), "valid_sat": torch.ones(1, 8, 8, dtype=torch.bool)}
+            "valid_grd": torch.ones(1, 8, 8, dtype=torch.bool),
+            "valid_sat": torch.ones(1, 8, 8, dtype=torch.bool)}
     assert float(model.loss(pred, batch)["flow"]) > 1.0
     assert float(on_tile_model.loss(pred, batch)["flow"]) < 1e-4
 
@@ -224,7 +226,8 @@ def _reference_parameter_count() -> int:
     resnet = conv(3, 64, 49, False) + 128 + 2 * block(64, 64) + block(64, 128) + block(128, 128) \
         + block(128, 256) + block(256, 256)  # layer3: DenseFlow's _make_layer(128, 256, 2)
     refine = conv(256, 256, 49) + 6 * 2 * conv(256, 256, 9) + conv(256, 256, 1)  # fnet1 / cnet1
-    encoder = conv(4 * 81, 256, 1) + conv(256, 192, 9) + conv(2, 128, 49) + conv(128, 64, 9) + conv(256, 126, 9)
+    encoder = conv(4 * 81, 256, 1) + conv(256, 192, 9) + conv(2, 128, 49) + conv(128, 64, 9) \
+        + conv(256, 126, 9)
     gru = 6 * conv(128 + 256, 128, 5)
     heads = conv(128, 256, 9) + conv(256, 2, 9)  # FlowHead
     heads += conv(128, 256, 9) + conv(256, 64, 9) + conv(64, 1, 9) + conv(1, 1, 1)  # FlowConfidence

@@ -244,7 +244,8 @@ def test_input_normalisation_is_the_models_and_none_by_default():
 
     assert DenseFlowConfig().input_norm == "none"
     x = torch.rand(1, 3, 16, 16)
-    plain, inet = ResNetFeatures([4, 4, 4, 4], input_norm="none"), ResNetFeatures([4, 4, 4, 4], input_norm="imagenet")
+    plain = ResNetFeatures([4, 4, 4, 4], input_norm="none")
+    inet = ResNetFeatures([4, 4, 4, 4], input_norm="imagenet")
     inet.load_state_dict(plain.state_dict())
     plain.eval(), inet.eval()
     mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
@@ -315,7 +316,8 @@ def test_geosem_train_resume_is_exact_and_eval_runs(tmp_path):
 
 
 # ------------------------------------------------------------------ GS-DenseFlow (B.6.3)
-GS = {"model.denseflow.geosem": "true", "model.denseflow.extent": "grid", "model.grid.n_z": 3, "model.radial_bins": 8,
+GS = {"model.denseflow.geosem": "true", "model.denseflow.extent": "grid", "model.grid.n_z": 3,
+      "model.radial_bins": 8,
       "model.radial_hidden": 16, "model.vertical_hidden": 8, "model.semantic_hidden": 8}
 
 

@@ -85,7 +85,8 @@ def test_paper_denseflow_configs(area):
     t = cfg.train
     assert (t.protocol, t.lr, t.weight_decay, t.onecycle_pct, t.onecycle_steps) == (
         "denseflow", 2e-5, 5e-5, 0.05, 400100)
-    assert (t.global_batch, t.epochs, t.mixed_precision, t.lr_schedule, cfg.run.seed) == (16, 40, "no", "constant", 0)
+    assert (t.global_batch, t.epochs, t.mixed_precision, t.lr_schedule, cfg.run.seed) == (
+        16, 40, "no", "constant", 0)
     assert df.pose_start * t.epochs == 25
 
 
@@ -102,4 +103,5 @@ def test_paper_gs_denseflow_configs(area):
     t, df = cfg.train, m.denseflow
     assert (t.protocol, t.lr, t.weight_decay, t.global_batch, t.epochs, t.mixed_precision) == (
         "shared", 1e-4, 0.0, 24, 25, "bf16")
-    assert (df.extent, m.grid.extent, df.init, df.upsample, df.pose_weighting) == ("grid", 35.5, "imagenet", 8, "c2")
+    assert (df.extent, m.grid.extent, df.init, df.upsample, df.pose_weighting) == (
+        "grid", 35.5, "imagenet", 8, "c2")

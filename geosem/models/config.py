@@ -109,8 +109,9 @@ class DenseFlowConfig:
     DenseFlow's VIGOR code (zexianghui/DenseFlow_localization, checked in docs/model.md)."""
 
     CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {
-        "gru": ("sep", "conv"), "pose_loss": ("l1", "vce"), "norm": PROJ_NORMS, "init": ("imagenet", "random"),
-        "input_norm": ("none", "imagenet"), "extent": ("tile", "grid"), "loss_cells": ("projected", "on_tile"),
+        "gru": ("sep", "conv"), "pose_loss": ("l1", "vce"), "norm": PROJ_NORMS,
+        "init": ("imagenet", "random"), "input_norm": ("none", "imagenet"), "extent": ("tile", "grid"),
+        "loss_cells": ("projected", "on_tile"),
         "pose_weighting": ("c2", "c")}
     widths: list[int] = field(default_factory=lambda: [64, 64, 128, 256])  # ResNet18 stem, layer1-3
     layer3_stride: int = 1  # DenseFlow: a stride-1 layer3 (features at stride 8); 2 = torchvision's
@@ -121,10 +122,10 @@ class DenseFlowConfig:
     # random init only (the synthetic / CPU configs and tests; not DenseFlow)
     weights_path: str = ""  # init imagenet: local torchvision- or timm-format ResNet18 state dict
     # (with layer3_stride 1 its layer3 is not loaded: DenseFlow's own stride-1 layer3 starts from init)
-    raft_path: str = ""  # init imagenet, optional: a local RAFT state dict (DenseFlow's op_flow/raft-kitti.pth)
-    # whose update block (motion encoder, GRU, flow head, upsampling mask) DenseFlow's code loads
-    # non-strictly; "" = those layers from the seeded init (differs from DenseFlow's code)
-    init_seed: int = 0  # seed of the random init (every layer not loaded from weights_path / raft_path)
+    raft_path: str = ""  # init imagenet, optional: a local RAFT state dict (DenseFlow's
+    # op_flow/raft-kitti.pth) whose update block (motion encoder, GRU, flow head, upsampling mask)
+    # DenseFlow's code loads non-strictly; "" = those layers from the seeded init (differs from theirs)
+    init_seed: int = 0  # seed of the random init (every layer not loaded from weights_path, raft_path)
     input_norm: str = "none"  # what the ResNets do to the [0, 1] RGB input: none (DenseFlow's loader:
     # ToTensor, its Normalize commented out) | imagenet (ImageNet mean / std)
     extent: str = "tile"  # tile: the n x n BEV covers each sample's satellite tile (cells of W/n pixels,

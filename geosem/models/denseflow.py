@@ -1,31 +1,37 @@
 """DenseFlow (Song et al., NeurIPS 2023) as a GeoSem back end: ``model.backend: denseflow``.
 
 Pipeline (``model.denseflow``; docs/model.md "DenseFlow" lists what was checked against DenseFlow's
-public code and what differs):
+public code, row by row):
 
 1. ResNet18 features of both views (:class:`ResNetFeatures`: stem + layers 1-3, layer3 at stride 1
-   as DenseFlow's, so stride 8; seeded random init, or a local torchvision/timm state dict), one
-   network per view, inside the BF16 feature region.
+   as DenseFlow's, so stride 8; ``init: imagenet`` loads torchvision's ImageNet ResNet18 file from
+   ``weights_path`` and refuses to build without it, ``init: random`` is the seeded init of the
+   synthetic configs), one network per view, inside the BF16 feature region; ``input_norm``: what
+   they do to the [0, 1] RGB batch (DenseFlow's: nothing).
 2. The ground BEV under the fixed camera-height assumption: the ground feature map sampled at the
    ground-plane points ``(x, y, -camera_height_m)`` of the ``model.grid`` cells (the shared
-   :class:`~geosem.models.lifting.Lifter` with one height) -> ``[B, C, n, n]``; the satellite
-   map resized to ``n x n`` cells covering the tile (``SatelliteCanvas.cell_centres_m(n)``).
+   :class:`~geosem.models.lifting.Lifter` with one height), scaled per sample to the tile's cells
+   with ``extent: tile`` (DenseFlow's) -> ``[B, C, n, n]``; the satellite map resized to ``n x n``
+   cells covering the tile (``SatelliteCanvas.cell_centres_m(n)``).
 3. RAFT-style estimation of the flow from every BEV cell to its satellite cell: one feature
    network (:class:`RefineNet`) for both maps, a context network on the BEV, all-pairs
    correlation, a ``corr_levels`` pooling pyramid, radius ``corr_radius`` lookups, ``iters``
-   GRU updates predicting a flow increment and a confidence logit. Flows are in satellite cell
-   units, ``(col, row)`` order, relative to the identity cell ``(j, i)``.
-4. Pose: confidence-weighted Procrustes (:func:`geosem.pose.procrustes.weighted_procrustes`) of
-   the ground cell centres (metres) against the satellite metres the final flow points at; with
-   ``ransac`` the shared RANSAC on these one-to-one correspondences.
+   GRU updates predicting a flow increment, a confidence logit and (``upsample > 1``) RAFT's
+   convex-upsampling mask. Flows are in satellite cell units, ``(col, row)`` order, relative to the
+   identity cell ``(j, i)``; the upsampled flows in fine cells (pixels at paper size).
+4. Pose: DenseFlow's confidence-weighted least squares (:func:`geosem.pose.procrustes.weighted_procrustes`
+   with ``cov = c^2`` under ``pose_weighting: c2``) of the fine ground cell centres (metres) against
+   the satellite metres the final upsampled flow points at; with ``ransac`` the shared RANSAC on
+   the BEV cells' one-to-one correspondences.
 
-Objective (:meth:`DenseFlow.loss`, DenseFlow's): the sequence loss over the updates of the L1
-flow error (satellite pixels) plus ``lambda_conf`` x the confidence term, and from ``pose_start``
-of training ``lambda_pose`` x the pose term. GS-DenseFlow (``model.denseflow.geosem``) adds the
-B.6.3 lifting and GeoSem's terms. ``pred`` keys: ``flows [K, B, 2, n, n]``, ``conf_logits
-[K, B, 1, n, n]``, ``conf_logit [B, 1, n, n]``, ``desc_grd``/``desc_sat [B, D, n, n]`` (the
-L2-normalised correlated features), ``match_logits [B, Ns, Ng]`` (level-0 correlation),
-``valid_grd``, ``valid_sat [B, n, n]`` (docs/contracts.md).
+Objective (:meth:`DenseFlow.loss`, DenseFlow's, at the upsampled resolution): the sequence loss over
+the updates of the L1 flow error (satellite pixels) plus ``lambda_conf`` x the confidence term over
+the projected cells (``loss_cells``), and from ``pose_start`` of training ``lambda_pose`` x the pose
+term. GS-DenseFlow (``model.denseflow.geosem``) adds the B.6.3 lifting and GeoSem's terms. ``pred``
+keys: ``flows [K, B, 2, n, n]``, ``flows_up [K, B, 2, f n, f n]``, ``conf_logits [K, B, 1, n, n]``,
+``conf_logit [B, 1, n, n]``, ``desc_grd``/``desc_sat [B, D, n, n]`` (the L2-normalised correlated
+features), ``match_logits [B, Ns, Ng]`` (level-0 correlation), ``valid_grd``, ``valid_sat [B, n, n]``,
+``xy_grd [B, n*n, 2]`` with ``extent: tile`` (docs/contracts.md).
 """
 
 from __future__ import annotations
@@ -94,7 +100,8 @@ class ResNetFeatures(nn.Module):
                  norm: type[nn.BatchNorm2d] = nn.BatchNorm2d, input_norm: str = "imagenet") -> None:
         super().__init__()
         if input_norm not in INPUT_NORMS:
-            raise ValueError(f"model.denseflow.input_norm: unknown {input_norm!r}; valid: {sorted(INPUT_NORMS)}")
+            raise ValueError(f"model.denseflow.input_norm: unknown {input_norm!r}; "
+                             f"valid: {sorted(INPUT_NORMS)}")
         self.input_norm = input_norm
         if len(widths) != 4 or min(widths) < 1:
             raise ValueError(f"model.denseflow.widths: expected 4 positive widths, got {list(widths)}")
@@ -307,7 +314,8 @@ def upsample_cells(x: torch.Tensor, size: int) -> torch.Tensor:
 RAFT_UPDATE_NAMES = {
     "encoder.convc1": "enc_corr.0", "encoder.convc2": "enc_corr.2", "encoder.convf1": "enc_flow.0",
     "encoder.convf2": "enc_flow.2", "encoder.conv": "enc_out",
-    **{f"gru.conv{g}{i}": f"gru.{part}.conv{g}" for g in "zrq" for i, part in ((1, "horizontal"), (2, "vertical"))},
+    **{f"gru.conv{g}{i}": f"gru.{part}.conv{g}"
+       for g in "zrq" for i, part in ((1, "horizontal"), (2, "vertical"))},
     "flow_head.conv1": "flow_head.0", "flow_head.conv2": "flow_head.2",
     "mask.0": "mask_head.0", "mask.2": "mask_head.2",
     # DenseFlow's own confidence head (in its checkpoints, not in raft-kitti.pth)
@@ -335,10 +343,11 @@ def load_raft_update(update: UpdateBlock, path: str) -> list[str]:
             key = f"update_block.{theirs}.{leaf}"
             if key not in state or f"{ours}.{leaf}" not in own:
                 continue
-            if state[key].shape != own[f"{ours}.{leaf}"].shape:
-                raise ValueError(f"model.denseflow.raft_path {path}: {key} is {tuple(state[key].shape)}, ours "
-                                 f"update.{ours}.{leaf} is {tuple(own[f'{ours}.{leaf}'].shape)} (RAFT's sizes: "
-                                 "hidden_dim 128, context_dim 128, corr_levels 4, corr_radius 4, upsample 8)")
+            mine = tuple(own[f"{ours}.{leaf}"].shape)
+            if tuple(state[key].shape) != mine:
+                raise ValueError(f"model.denseflow.raft_path {path}: {key} is {tuple(state[key].shape)}, "
+                                 f"ours update.{ours}.{leaf} is {mine} (RAFT's sizes: hidden_dim 128, "
+                                 "context_dim 128, corr_levels 4, corr_radius 4, upsample 8)")
             loaded[f"{ours}.{leaf}"] = state[key]
     if not any(k.startswith("enc_corr.") for k in loaded):
         raise ValueError(f"model.denseflow.raft_path {path}: no RAFT update block in it (expected keys "
@@ -454,8 +463,8 @@ class DenseFlow(nn.Module):
         path = str(df.weights_path)
         if str(df.init) == "random":
             if str(df.raft_path):
-                raise ValueError(f"model.denseflow.raft_path={df.raft_path} with model.denseflow.init=random: "
-                                 f"set init=imagenet to load the published initialisation")
+                raise ValueError(f"model.denseflow.raft_path={df.raft_path} with model.denseflow.init="
+                                 f"random: set init=imagenet to load the published initialisation")
             if path:
                 raise ValueError(f"model.denseflow.weights_path={path} with model.denseflow.init=random: "
                                  f"set init=imagenet to load it, or weights_path='' for the random init")
@@ -463,7 +472,8 @@ class DenseFlow(nn.Module):
         if not path:
             raise ValueError(
                 "model.denseflow.weights_path is empty: model.denseflow.init=imagenet (DenseFlow's ResNet18 "
-                f"layers start from ImageNet) needs torchvision's ImageNet ResNet18 state dict {RESNET18_FILE} "
+                "layers start from ImageNet) needs torchvision's ImageNet ResNet18 state dict "
+                f"{RESNET18_FILE} "
                 f"(torchvision.models.ResNet18_Weights.IMAGENET1K_V1, {RESNET18_URL}) on a local disk: "
                 f"model.denseflow.weights_path=/path/to/{RESNET18_FILE} (nothing is downloaded); "
                 "model.denseflow.init=random trains from a seeded random init instead (not DenseFlow)")
@@ -501,7 +511,8 @@ class DenseFlow(nn.Module):
             return None
         canvas = sat_canvas(batch)
         if canvas.height != canvas.width:
-            raise ValueError(f"model.denseflow.extent=tile needs a square tile, got {canvas.height} x {canvas.width}")
+            raise ValueError(f"model.denseflow.extent=tile needs a square tile, "
+                             f"got {canvas.height} x {canvas.width}")
         n = self.grid.n
         return canvas.mpp.reshape(-1) * canvas.width * (n - 1) / (2 * n) / self.grid.extent
 

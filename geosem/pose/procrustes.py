@@ -84,7 +84,8 @@ def weighted_procrustes(
             f"s {tuple(s.shape)}, c {tuple(c.shape)}"
         )
     if cov is not None and cov.shape != c.shape:
-        raise ValueError(f"weighted_procrustes: cov must have c's shape {tuple(c.shape)}, got {tuple(cov.shape)}")
+        raise ValueError(f"weighted_procrustes: cov must have c's shape {tuple(c.shape)}, "
+                         f"got {tuple(cov.shape)}")
     R, t, ok = procrustes_rt(g.float(), s.float(), c.float(), eps, min_spread,
                              None if cov is None else cov.float())
     return SE2(R, t), ok

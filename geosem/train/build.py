@@ -218,8 +218,9 @@ def check_protocol(cfg) -> None:
     if str(t.protocol) != "denseflow":
         return
     if str(t.lr_schedule) != "constant" or int(t.warmup_steps) != 0:
-        raise ValueError(f"train.protocol=denseflow lays out its own OneCycle schedule: leave train.lr_schedule="
-                         f"constant and train.warmup_steps=0 (got {t.lr_schedule}, {t.warmup_steps})")
+        raise ValueError(f"train.protocol=denseflow lays out its own OneCycle schedule: leave "
+                         f"train.lr_schedule=constant and train.warmup_steps=0 "
+                         f"(got {t.lr_schedule}, {t.warmup_steps})")
     if str(cfg.model.backend) != "denseflow":
         raise ValueError(f"train.protocol=denseflow restarts at model.denseflow.pose_start, the DenseFlow "
                          f"back end's pose phase; model.backend is {cfg.model.backend}")

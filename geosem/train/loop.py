@@ -215,7 +215,8 @@ class Trainer:
         self.scheduler = build.build_scheduler(self.cfg, opt, self.total_steps, phase=1)
         self.state.phase = 1
         LOG.info("step %d: pose phase (model.denseflow.pose_start=%s): new AdamW state and OneCycle "
-                 "schedule (train.protocol=denseflow)", self.state.global_step, self.cfg.model.denseflow.pose_start)
+                 "schedule (train.protocol=denseflow)", self.state.global_step,
+                 self.cfg.model.denseflow.pose_start)
 
     def _step(self, it) -> tuple[dict, list[str], bool, float, float]:
         from devices import synchronize
