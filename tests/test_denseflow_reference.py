@@ -401,3 +401,21 @@ def test_raft_update_block_loads_as_denseflows_non_strict_load(tmp_path):
     torch.save({"module.fnet.conv1.weight": torch.zeros(1)}, path)
     with pytest.raises(ValueError, match="no RAFT update block"):
         build_model(_cfg(**over))
+
+
+def test_an_imagenet_initialised_checkpoint_evaluates_without_the_weights_file(synth_root, tmp_path):
+    """Training needs the ImageNet file; the checkpoint holds every tensor, so ``geosem eval`` of it
+    builds without the file (which may live on the training machine only)."""
+    from geosem.cli import main
+    from geosem.models.denseflow import ResNetFeatures
+    from geosem.train.cli_train import train_main
+
+    path = tmp_path / "resnet18-f37072fd.pth"
+    torch.save(ResNetFeatures([8, 8, 16, 16], 2).state_dict(), path)
+    cfg = _protocol_cfg(synth_root, "train.max_steps=2", "train.val_every=-1", "model.denseflow.init=imagenet",
+                        f"model.denseflow.weights_path={path}")
+    run = tmp_path / "run"
+    assert train_main(cfg, run, None) == 0
+    path.unlink()
+    assert main(["eval", "--checkpoint", str(run / "checkpoints" / "step_00000002"), "--ransac", "off",
+                 "eval.max_samples=2"]) == 0

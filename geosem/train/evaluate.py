@@ -411,6 +411,19 @@ def load_eval_config(ckpt: Path, overrides: list[str]):
     return load_config(cfg_path, overrides)
 
 
+def checkpoint_build_config(cfg):
+    """The config a checkpoint's model is built from before its weights are loaded: DenseFlow
+    checkpoints hold every tensor, so its initialisation files (``model.denseflow.weights_path`` /
+    ``raft_path``, which ``init: imagenet`` requires) need not be at hand to evaluate one."""
+    if str(cfg.model.backend) != "denseflow":
+        return cfg
+    from omegaconf import OmegaConf
+
+    out = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
+    out.model.denseflow.init, out.model.denseflow.weights_path, out.model.denseflow.raft_path = "random", "", ""
+    return out
+
+
 def load_eval_model(ckpt: str | Path, overrides: list[str] | None = None, log=None):
     """``(cfg, accelerator, model)``: the checkpoint's config (plus overrides) and its weights on the
     bound ``run.device`` (:func:`geosem.train.build.bind_run_device`), ready for :func:`map_split`.
@@ -422,7 +435,7 @@ def load_eval_model(ckpt: str | Path, overrides: list[str] | None = None, log=No
     cfg = load_eval_config(ckpt, overrides or [])
     dev = build.bind_run_device(cfg, log)
     acc = build.make_accelerator(dev, mixed_precision="no")
-    model = build.build_model(cfg)
+    model = build.build_model(checkpoint_build_config(cfg))
     weights = ckpt / "model.safetensors"
     load_model_weights(model, read_tensors(weights), str(weights))
     model.to(acc.device)
