@@ -124,6 +124,20 @@ def test_accumulation_matches_one_big_batch(tmp_path):
         assert torch.allclose(v, params(b)[k], atol=1e-5), k
 
 
+def test_resume_accepts_keys_added_since_with_the_older_behaviour(tmp_path):
+    """A checkpoint written before train.protocol / train.onecycle_* existed resumes under the shared
+    protocol (what the older code ran); asking it for DenseFlow's protocol is refused."""
+    from omegaconf import OmegaConf
+
+    old = OmegaConf.create(config_yaml(toy_config()))
+    for k in ("protocol", "onecycle_pct", "onecycle_steps"):
+        del old.train[k]
+    saved = OmegaConf.to_yaml(old)
+    check_resume_config(saved, toy_config(), tmp_path)
+    with pytest.raises(ValueError, match=r"train.protocol: '<absent>' -> 'denseflow'"):
+        check_resume_config(saved, toy_config("train.protocol=denseflow"), tmp_path)
+
+
 def test_resume_ignores_the_settings_of_another_back_end(tmp_path):
     """An FG^2 checkpoint resumes when a default of model.denseflow / model.viewbridge changed
     since; the same change refuses a DenseFlow run's resume."""

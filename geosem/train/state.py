@@ -55,6 +55,14 @@ def config_yaml(cfg) -> str:
 
 
 EXTENDABLE = ("train.max_steps", "train.epochs")
+# keys added to the config after runs were made, with the value that computes what the older code
+# did: a checkpoint without the key resumes when the key has that value
+ADDED_KEYS = {"train.protocol": "shared", "train.onecycle_pct": 0.05, "train.onecycle_steps": 0}
+
+
+def _added_with_old_behaviour(diff: str) -> bool:
+    key, _, change = diff.partition(": ")
+    return key in ADDED_KEYS and change == f"'<absent>' -> {ADDED_KEYS[key]!r}"
 
 
 def check_resume_config(saved_yaml: str, cfg, where: Path, extend: bool = False) -> list[str]:
@@ -74,6 +82,7 @@ def check_resume_config(saved_yaml: str, cfg, where: Path, extend: bool = False)
         d for d in config_diff(saved, cfg)
         if d.split(":", 1)[0] not in RESUME_MAY_CHANGE
         and not (same_backend and foreign_backend_key(d.split(":", 1)[0], backend))  # unread settings
+        and not _added_with_old_behaviour(d)
     ]
     grown = [d for d in diffs if d.split(":", 1)[0] in EXTENDABLE and _grows(saved, cfg, d.split(":", 1)[0])]
     if extend and grown:
