@@ -8,13 +8,12 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import pytest
 import torch
 import torch.nn.functional as F
 
-from geosem.config import load_config
+from geosem.config import CONFIG_DIR, load_config
 from geosem.geometry import SE2, BEVGrid
 from geosem.geometry.canvas import SatelliteCanvas
 from geosem.models.denseflow import convex_upsample, gt_flow, upsample_cells
@@ -26,7 +25,6 @@ from tests.resume_helpers import assert_same_state, final_state
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
-ROOT = Path(__file__).resolve().parents[1]
 GRD, SAT = (32, 64), (32, 32)
 TINY = {
     "model.backend": "denseflow", "model.grid.n": 8, "model.denseflow.init": "random",
@@ -244,12 +242,12 @@ def test_paper_denseflow_builds_with_the_references_parameter_count(tmp_path):
     assert _reference_parameter_count() == 29_846_339
     path = tmp_path / "resnet18-f37072fd.pth"
     torch.save(ResNetFeatures([64, 64, 128, 256], 2).state_dict(), path)
-    cfg = load_config(ROOT / "geosem" / "configs" / "vigor_cross_unknown_denseflow.yaml",
+    cfg = load_config(CONFIG_DIR / "vigor_cross_unknown_denseflow.yaml",
                       [f"model.denseflow.weights_path={path}"])
     model = build_model(cfg)
     assert sum(p.numel() for p in model.parameters()) == 29_846_339
     assert sum(p.numel() for p in model.update.mask_head.parameters()) == 443_200
-    gs = build_model(load_config(ROOT / "geosem" / "configs" / "vigor_cross_unknown_gs_denseflow.yaml",
+    gs = build_model(load_config(CONFIG_DIR / "vigor_cross_unknown_gs_denseflow.yaml",
                                  [f"model.denseflow.weights_path={path}"]))
     heads = sum(p.numel() for m in (gs.radial, gs.vertical, gs.semantic) for p in m.parameters())
     assert sum(p.numel() for p in gs.parameters()) == 29_846_339 + heads == 30_070_599
@@ -257,7 +255,7 @@ def test_paper_denseflow_builds_with_the_references_parameter_count(tmp_path):
 
 @pytest.mark.parametrize("name", ["vigor_cross_unknown_denseflow", "vigor_same_unknown_gs_denseflow"])
 def test_paper_configs_refuse_to_train_without_imagenet_weights(name):
-    cfg = load_config(ROOT / "geosem" / "configs" / f"{name}.yaml")
+    cfg = load_config(CONFIG_DIR / f"{name}.yaml")
     assert cfg.model.denseflow.init == "imagenet" and cfg.model.denseflow.weights_path == ""
     with pytest.raises(ValueError, match=r"weights_path.*resnet18-f37072fd\.pth"):
         build_model(cfg)
@@ -310,7 +308,7 @@ def _protocol_cfg(synth_root, *extra):
              "data.num_workers=0", "train.val_every=4", "train.val_max_samples=2", "train.image_every=0",
              "train.ckpt_every=0", "train.protocol=denseflow", "train.lr=1e-3", "train.weight_decay=5e-5",
              "model.denseflow.pose_start=0.5", *extra]
-    return load_config(ROOT / "geosem" / "configs" / "tiny.yaml", over)
+    return load_config(CONFIG_DIR / "tiny.yaml", over)
 
 
 def test_denseflow_protocol_restarts_at_the_pose_phase_and_resumes_exactly(synth_root, tmp_path):
@@ -412,8 +410,8 @@ def test_an_imagenet_initialised_checkpoint_evaluates_without_the_weights_file(s
 
     path = tmp_path / "resnet18-f37072fd.pth"
     torch.save(ResNetFeatures([8, 8, 16, 16], 2).state_dict(), path)
-    cfg = _protocol_cfg(synth_root, "train.max_steps=2", "train.val_every=-1", "model.denseflow.init=imagenet",
-                        f"model.denseflow.weights_path={path}")
+    cfg = _protocol_cfg(synth_root, "train.max_steps=2", "train.val_every=-1",
+                        "model.denseflow.init=imagenet", f"model.denseflow.weights_path={path}")
     run = tmp_path / "run"
     assert train_main(cfg, run, None) == 0
     path.unlink()

@@ -420,7 +420,8 @@ def checkpoint_build_config(cfg):
     from omegaconf import OmegaConf
 
     out = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
-    out.model.denseflow.init, out.model.denseflow.weights_path, out.model.denseflow.raft_path = "random", "", ""
+    df = out.model.denseflow
+    df.init, df.weights_path, df.raft_path = "random", "", ""
     return out
 
 
