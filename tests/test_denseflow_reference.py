@@ -18,7 +18,7 @@ from geosem.geometry import SE2, BEVGrid
 from geosem.geometry.canvas import SatelliteCanvas
 from geosem.models.denseflow import convex_upsample, gt_flow, upsample_cells
 from geosem.models.lifting import Lifter
-from geosem.models.registry import build_model
+from geosem.models.build import build_model
 from geosem.models.testing import random_batch, random_targets
 from geosem.pose.procrustes import weighted_procrustes
 from tests.resume_helpers import assert_same_state, final_state
