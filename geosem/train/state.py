@@ -32,6 +32,7 @@ class RunState:
     last_checkpoint: str = ""
     last_good_checkpoint: str = ""  # the newest checkpoint saved right after a finite step
     scheduler: dict = field(default_factory=dict)
+    phase: int = 0  # train.protocol denseflow: 0 before the restart at the pose phase, 1 after
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -54,6 +55,14 @@ def config_yaml(cfg) -> str:
 
 
 EXTENDABLE = ("train.max_steps", "train.epochs")
+# keys added to the config after runs were made, with the value that computes what the older code
+# did: a checkpoint without the key resumes when the key has that value
+ADDED_KEYS = {"train.protocol": "shared", "train.onecycle_pct": 0.05, "train.onecycle_steps": 0}
+
+
+def _added_with_old_behaviour(diff: str) -> bool:
+    key, _, change = diff.partition(": ")
+    return key in ADDED_KEYS and change == f"'<absent>' -> {ADDED_KEYS[key]!r}"
 
 
 def check_resume_config(saved_yaml: str, cfg, where: Path, extend: bool = False) -> list[str]:
@@ -73,13 +82,15 @@ def check_resume_config(saved_yaml: str, cfg, where: Path, extend: bool = False)
         d for d in config_diff(saved, cfg)
         if d.split(":", 1)[0] not in RESUME_MAY_CHANGE
         and not (same_backend and foreign_backend_key(d.split(":", 1)[0], backend))  # unread settings
+        and not _added_with_old_behaviour(d)
     ]
     grown = [d for d in diffs if d.split(":", 1)[0] in EXTENDABLE and _grows(saved, cfg, d.split(":", 1)[0])]
     if extend and grown:
-        if cfg.train.lr_schedule != "constant":
-            raise ValueError(f"refusing to extend {where}: train.lr_schedule={cfg.train.lr_schedule} "
-                             f"depends on the planned number of steps ({', '.join(grown)}); only a "
-                             f"constant schedule can be extended exactly")
+        if cfg.train.lr_schedule != "constant" or str(cfg.train.get("protocol", "shared")) != "shared":
+            raise ValueError(f"refusing to extend {where}: train.lr_schedule={cfg.train.lr_schedule} / "
+                             f"train.protocol={cfg.train.get('protocol', 'shared')} depends on the planned "
+                             f"number of steps ({', '.join(grown)}); only a constant schedule of the shared "
+                             f"protocol can be extended exactly")
         diffs = [d for d in diffs if d not in grown]
     if diffs:
         hint = ("" if extend or not grown else
