@@ -77,6 +77,13 @@ def format_report(report: dict[str, Any]) -> str:
         lines += _device_lines(report)
     if "deterministic" in report:
         lines.append(_deterministic_line(report["deterministic"]))
+    if "fingerprint" in report:
+        from devices.fingerprint import summary
+
+        fp = report["fingerprint"]
+        lines.append(f"machine fingerprint {summary(fp)}")
+        lines.append(f"  CPU ISA flags: {' '.join(fp['cpu']['isa_flags']) or '-'}; MKL: {fp['torch'].get('mkl', 'no')}; "
+                     f"LAPACK: {fp['torch'].get('lapack', '?')}")
     env = report["env"]
     lines.append(f"TORCH_DEVICE_BACKEND_AUTOLOAD: {_or(env['TORCH_DEVICE_BACKEND_AUTOLOAD'], '<unset>')}")
     eps = report["torch_backend_entry_points"]

@@ -101,4 +101,7 @@ def collect_report(device: str = "auto", deterministic: bool = False) -> dict[st
         set_deterministic(True)
     report["deterministic"] = {"applied": deterministic, **deterministic_state()}
     report["resolved"] = _resolved_info(device)
+    from devices.fingerprint import machine_fingerprint
+
+    report["fingerprint"] = machine_fingerprint(report["resolved"].get("device"))
     return report

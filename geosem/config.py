@@ -35,6 +35,7 @@ class RunConfig:
     seed: int = 0  # seeds python, numpy, torch and the device RNGs
     device: str = "auto"  # auto | npu | cuda | cpu (with an index: npu:3)
     deterministic: bool = False  # deterministic kernels; also exports HCCL_DETERMINISTIC=true
+    threads: int = 0  # > 0: torch's intra-op CPU threads (torch.set_num_threads); 0: torch's default
 
 
 @dataclass

@@ -65,14 +65,48 @@ def inverse_prob(prob: torch.Tensor) -> torch.Tensor:
 Generators = torch.Generator | list[torch.Generator] | None
 
 
+def per_sample(make, shape: tuple[int, ...], generator: Generators, where: str = "draw") -> torch.Tensor:
+    """``make(shape, generator) -> tensor`` of ``shape [B, ...]`` from one generator (None: torch's),
+    or, with one generator per sample (a list of ``B``), sample ``i``'s slice ``make(shape[1:],
+    generator[i])``: its numbers then depend on its own generator and the per-sample shape only,
+    not on its batch (its neighbours, its position, the batch size). One call per sample and per
+    draw: the draws of a batch are a handful of such calls, the computation stays batched."""
+    if not isinstance(generator, (list, tuple)):
+        return make(tuple(shape), generator)
+    if len(generator) != shape[0]:
+        raise ValueError(f"{where}: {len(generator)} generators for a batch of {shape[0]}")
+    if not generator:
+        return make(tuple(shape), None)
+    return torch.stack([make(tuple(shape[1:]), g) for g in generator])
+
+
+def rand(shape: tuple[int, ...], generator: Generators = None, device=None) -> torch.Tensor:
+    """``U[0, 1)`` float32 of ``shape [B, ...]`` (see :func:`per_sample`)."""
+    return per_sample(lambda s, g: torch.rand(s, generator=g, device=device), shape, generator, "rand")
+
+
+def randint(high: int, shape: tuple[int, ...], generator: Generators = None, device=None) -> torch.Tensor:
+    """int64 uniform in ``[0, high)`` of ``shape [B, ...]`` (see :func:`per_sample`)."""
+    return per_sample(lambda s, g: torch.randint(0, high, s, generator=g, device=device), shape, generator,
+                      "randint")
+
+
+def exponential(shape: tuple[int, ...], generator: Generators = None, device=None) -> torch.Tensor:
+    """``Exp(1)`` float32 of ``shape [B, ...]`` (see :func:`per_sample`)."""
+    return per_sample(lambda s, g: torch.empty(s, device=device).exponential_(generator=g), shape, generator,
+                      "exponential")
+
+
 def uniform_like(x: torch.Tensor, generator: Generators = None) -> torch.Tensor:
     """``U[0, 1)`` of ``x``'s shape ``[B, ...]``: from one generator (None: torch's), or from one
     generator per sample (a list of ``B``), so a sample's draws do not depend on its batch."""
-    if not isinstance(generator, (list, tuple)):
-        return torch.empty_like(x).uniform_(generator=generator)
-    if len(generator) != x.shape[0]:
-        raise ValueError(f"uniform_like: {len(generator)} generators for a batch of {x.shape[0]}")
-    return torch.stack([torch.empty_like(x[i]).uniform_(generator=g) for i, g in enumerate(generator)])
+    return per_sample(lambda s, g: torch.empty(s, dtype=x.dtype, device=x.device).uniform_(generator=g),
+                      tuple(x.shape), generator, "uniform_like")
+
+
+def select_generators(generator: Generators, rows: list[int]) -> Generators:
+    """The generators of the samples ``rows`` (a single generator or None is shared)."""
+    return [generator[i] for i in rows] if isinstance(generator, (list, tuple)) else generator
 
 
 def gumbel_topk(

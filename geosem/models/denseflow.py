@@ -199,12 +199,23 @@ class _GRUConvs(ConvGRU):
 GRUS = {"sep": SepConvGRU, "conv": ConvGRU}
 
 
+def no_bias_conv(c_in: int, c_out: int, kernel: int, padding: int) -> nn.Conv2d:
+    """A convolution followed by an instance norm: no bias (it would cancel in the norm). Old
+    checkpoints' bias of it is dropped at load (:func:`geosem.models.legacy.upgrade_legacy_weights`)."""
+    conv = nn.Conv2d(c_in, c_out, kernel, padding=padding, bias=False)
+    conv.cancelled_bias = "an instance norm follows, which subtracts a per-channel bias"
+    return conv
+
+
 class ResidualBlock(nn.Module):
-    """RAFT's residual block (instance norm): ``relu(x + relu(n(conv(relu(n(conv(x)))))))``."""
+    """RAFT's residual block (instance norm): ``relu(x + relu(n(conv(relu(n(conv(x)))))))``.
+
+    The convolutions have no bias: the (affine-free) instance norm right after each subtracts the
+    per-channel mean, so a bias would cancel exactly and its gradient be identically zero."""
 
     def __init__(self, c: int) -> None:
         super().__init__()
-        self.conv1, self.conv2 = nn.Conv2d(c, c, 3, padding=1), nn.Conv2d(c, c, 3, padding=1)
+        self.conv1, self.conv2 = no_bias_conv(c, c, 3, padding=1), no_bias_conv(c, c, 3, padding=1)
         self.norm = nn.InstanceNorm2d(c)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -223,7 +234,7 @@ class RefineNet(nn.Module):
             raise ValueError(f"model.denseflow.refine_blocks must be >= 0, got {blocks}")
         self.stem = None
         if blocks > 0:
-            self.stem = nn.Sequential(nn.Conv2d(c_in, c_in, 7, padding=3), nn.InstanceNorm2d(c_in), nn.ReLU(),
+            self.stem = nn.Sequential(no_bias_conv(c_in, c_in, 7, padding=3), nn.InstanceNorm2d(c_in), nn.ReLU(),
                                       *(ResidualBlock(c_in) for _ in range(blocks)))
         self.out = nn.Conv2d(c_in, c_out, 1)
 

@@ -13,7 +13,13 @@ from torch import nn
 
 
 class PlanarBlock(nn.Module):
-    """Pre-norm transformer block over the ``n x n`` plane: ``x + MHSA(LN x)``, ``x + FFN(LN x)``."""
+    """Pre-norm transformer block over the ``n x n`` plane: ``x + MHSA(LN x)``, ``x + FFN(LN x)``.
+
+    The ``qkv`` projection has a query bias ``q_bias`` and a value bias ``v_bias`` but no key
+    bias (as BEiT / timm): a key bias adds ``q . b_k``, the same for every key, to a query's
+    scores, which the softmax ignores, so its gradient is identically zero and Adam would only
+    turn rounding noise into steps. Checkpoints with the old ``qkv.bias [3 dim]`` still load
+    (:func:`geosem.models.legacy.upgrade_legacy_weights`: the key part is dropped, named in a log line)."""
 
     def __init__(self, dim: int, heads: int, ffn_ratio: float) -> None:
         super().__init__()
@@ -21,7 +27,10 @@ class PlanarBlock(nn.Module):
             raise ValueError(f"model.planar_dim={dim} must be divisible by model.planar_heads={heads}")
         self.heads = heads
         self.norm1 = nn.LayerNorm(dim)
-        self.qkv = nn.Linear(dim, 3 * dim)
+        self.qkv = nn.Linear(dim, 3 * dim, bias=False)
+        bound = 1.0 / dim**0.5  # nn.Linear's default bias initialisation
+        self.q_bias = nn.Parameter(torch.empty(dim).uniform_(-bound, bound))
+        self.v_bias = nn.Parameter(torch.empty(dim).uniform_(-bound, bound))
         self.attn_out = nn.Linear(dim, dim)
         self.norm2 = nn.LayerNorm(dim)
         hidden = int(round(dim * ffn_ratio))
@@ -30,7 +39,9 @@ class PlanarBlock(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``[B, N, dim]`` -> ``[B, N, dim]``."""
         b, n, d = x.shape
-        q, k, v = self.qkv(self.norm1(x)).view(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        bias = torch.cat([self.q_bias, torch.zeros_like(self.q_bias), self.v_bias])
+        qkv = F.linear(self.norm1(x), self.qkv.weight, bias)
+        q, k, v = qkv.view(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
         a = F.scaled_dot_product_attention(q, k, v)  # [B, heads, N, d / heads]
         x = x + self.attn_out(a.transpose(1, 2).reshape(b, n, d))
         return x + self.ffn(self.norm2(x))
@@ -75,3 +86,4 @@ class GroundProjection(nn.Module):
 
     def forward(self, bev: torch.Tensor) -> torch.Tensor:
         return self.proj(bev)
+

@@ -29,18 +29,31 @@ from geosem.pose.procrustes import procrustes_rt
 from geosem.pose.sampling import draw_rounds
 
 
+_RAW = 2**62  # raw integers of the minimal-set draws: uniform in [0, 2^62), reduced by a modulo
+
+
+def triplet_randoms(b: int, h: int, generator=None, device=None) -> torch.Tensor:
+    """``[b, h, 3]`` raw integers in ``[0, 2^62)`` for :func:`weighted_triplets` /
+    :func:`distinct_triplets`; ``generator``: one, or one per row (a list of ``b``)."""
+    from geosem.matching import randint
+
+    return randint(_RAW, (b, h, 3), generator, device)
+
+
 def distinct_triplets(
-    b: int, h: int, m: int, generator: torch.Generator | None = None, device=None
+    b: int, h: int, m: int, generator: torch.Generator | None = None, device=None,
+    raw: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """``[b, h, 3]`` indices in ``[0, m)``, three distinct values per row (uniform)."""
+    """``[b, h, 3]`` indices in ``[0, m)``, three distinct values per row (uniform; modulo bias
+    below ``2^-40``). ``raw``: the :func:`triplet_randoms` to use (else drawn from ``generator``)."""
     if m < 3:
         raise ValueError(f"RANSAC needs at least 3 matches per round, got {m}")
-    kw = dict(generator=generator, device=device)
-    i = torch.randint(0, m, (b, h), **kw)
-    j = torch.randint(0, m - 1, (b, h), **kw)
+    raw = triplet_randoms(b, h, generator, device) if raw is None else raw
+    i = raw[..., 0] % m
+    j = raw[..., 1] % (m - 1)
     j = j + (j >= i).long()
     lo, hi = torch.minimum(i, j), torch.maximum(i, j)
-    k = torch.randint(0, m - 2, (b, h), **kw)
+    k = raw[..., 2] % (m - 2)
     k = k + (k >= lo).long()
     k = k + (k >= hi).long()
     return torch.stack([i, j, k], dim=-1)
@@ -85,29 +98,26 @@ MINIMAL_SETS = ("weighted", "uniform")
 REFINES = ("inliers", "p_weighted")
 
 
-def _uniform_below(bound: torch.Tensor, generator) -> torch.Tensor:
-    """Integers uniform in ``[0, bound)`` (``bound <= 2^40``; modulo bias below ``2^-22``)."""
-    r = torch.randint(0, 2**62, bound.shape, generator=generator, device=bound.device)
-    return r % bound.clamp_min(1)
-
-
-def weighted_triplets(w: torch.Tensor, h: int, generator=None) -> tuple[torch.Tensor, torch.Tensor]:
+def weighted_triplets(w: torch.Tensor, h: int, generator=None,
+                      raw: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """``[B, h, 3]`` indices drawn without replacement with probability ``w [B, m]``, and ``ok [B, h]``.
 
     ``torch.multinomial(w, 3)`` per row, fixed-shape: the weights are quantised to ``2^-40`` of
     their sum (an integer cumulative sum); each draw is uniform over the remaining integer mass
-    and mapped past the intervals of the entries already drawn. ``ok`` is False where fewer
-    than 3 weights are positive.
+    (a raw integer of ``[0, 2^62)`` modulo it: bias below ``2^-22``) and mapped past the
+    intervals of the entries already drawn. ``ok`` is False where fewer than 3 weights are
+    positive. ``raw``: the :func:`triplet_randoms` to use (else drawn from ``generator``).
     """
     b, m = w.shape
+    raw = triplet_randoms(b, h, generator, w.device) if raw is None else raw
     scale = (2.0**40) / w.sum(1, keepdim=True).clamp_min(1e-30)
     q = (w.clamp_min(0) * scale).long()
     cdf = q.cumsum(1)
     total = cdf[:, -1:].expand(b, h)
     picked, lo_q = [], []  # (interval start, width) of the drawn entries, in draw order
     removed = torch.zeros(b, h, dtype=torch.long, device=w.device)
-    for _ in range(3):
-        r = _uniform_below(total - removed, generator)
+    for n in range(3):
+        r = raw[..., n] % (total - removed).clamp_min(1)
         for lo, width in sorted_intervals(lo_q):
             r = r + width * (r >= lo).long()
         j = torch.searchsorted(cdf, r, right=True).clamp_max(m - 1)
@@ -129,22 +139,23 @@ def sorted_intervals(lo_q: list) -> list:
             (torch.where(swap, l0, l1), torch.where(swap, w0, w1))]
 
 
-def _hypotheses(g, s, w, hypotheses: int, minimal_sets: str, generator):
-    """``R [B, H, 2, 2]``, ``t [B, H, 2]``, ``ok [B, H]``: minimal sets of ``g, s [B, m, 2]``."""
+def _hypotheses(g, s, w, hypotheses: int, minimal_sets: str, raw):
+    """``R [B, H, 2, 2]``, ``t [B, H, 2]``, ``ok [B, H]``: minimal sets of ``g, s [B, m, 2]``
+    from the raw integers ``raw [B, H, 3]`` (:func:`triplet_randoms`)."""
     b, m, _ = g.shape
     if minimal_sets == "weighted":
-        tri, ok_draw = weighted_triplets(w, hypotheses, generator)
+        tri, ok_draw = weighted_triplets(w, hypotheses, raw=raw)
     else:
-        tri = distinct_triplets(b, hypotheses, m, generator, g.device)
+        tri = distinct_triplets(b, hypotheses, m, raw=raw)
         ok_draw = ((w > 0).gather(1, tri.reshape(b, -1)).reshape(tri.shape)).all(-1)
     ones = torch.ones_like(tri, dtype=g.dtype)
     R, t, ok = procrustes_rt(_gather_points(g, tri), _gather_points(s, tri), ones)
     return R, t, ok & ok_draw
 
 
-def _best_of_rounds(g, s, w, hypotheses, threshold_m, minimal_sets, generator):
+def _best_of_rounds(g, s, w, hypotheses, threshold_m, minimal_sets, raw):
     """Best hypothesis of each row of ``g, s [N, m, 2]``: ``R [N, 2, 2]``, ``t [N, 2]``, ``score [N]``."""
-    R, t, ok = _hypotheses(g, s, w, hypotheses, minimal_sets, generator)
+    R, t, ok = _hypotheses(g, s, w, hypotheses, minimal_sets, raw)
     beta = 5.0 / threshold_m  # soft inlier: sigmoid(beta (th - r)), in place on the [N, H, m] block
     soft = squared_residuals_gemm(R, t, g, s).sqrt_().mul_(-beta).add_(beta * threshold_m).sigmoid_()
     live = (w > 0).to(g.dtype)
@@ -208,13 +219,18 @@ def ransac_pose(
     ``chunk_elems``: rounds are scored together in chunks of at most this many residuals
     (``B x rounds x hypotheses x matches``); 0: 2^26 (256 MiB of float32) on an accelerator,
     2^20 on the CPU, where one round's block staying in cache is twice as fast. Returns the
-    :class:`SE2` batch and ``ok [B]`` (False: no valid hypothesis; identity).
+    :class:`SE2` batch and ``ok [B]`` (False: no valid hypothesis; identity). ``generator``: one
+    generator, or one per sample (a list of ``B``): then every draw of sample ``i`` (its rounds'
+    matches, its minimal sets) comes from ``generator[i]`` alone, and its pose does not depend on
+    the batch it is solved in (:func:`geosem.matching.per_sample`).
     """
     _check(minimal_sets, refine_mode)
     b, ns, ng = P.shape
     P = P.float()
     matches = min(matches, ns * ng)
     idx = draw_rounds(P, matches, rounds, generator, sampler)  # [B, R, m]
+    # every round's minimal-set randoms up front, per sample: the chunks below mix samples
+    raw = triplet_randoms(b, rounds * hypotheses, generator, P.device).reshape(b * rounds, hypotheses, 3)
     flat = idx.reshape(b, -1)
     w = P.reshape(b, -1).gather(1, flat).reshape(b * rounds, matches)
     g = _gather_points(xy_grd, flat % ng).reshape(b * rounds, matches, 2)
@@ -222,7 +238,7 @@ def ransac_pose(
     chunk_elems = chunk_elems or (2**20 if P.device.type == "cpu" else 2**26)
     step = max(1, chunk_elems // max(1, hypotheses * matches))
     parts = [_best_of_rounds(g[i:i + step], s[i:i + step], w[i:i + step], hypotheses, threshold_m,
-                             minimal_sets, generator) for i in range(0, b * rounds, step)]
+                             minimal_sets, raw[i:i + step]) for i in range(0, b * rounds, step)]
     R, t, score = (torch.cat(x).reshape(b, rounds, *x[0].shape[1:]) for x in zip(*parts))
     best, r = score.max(dim=1)
     R = R.gather(1, r[:, None, None, None].expand(-1, 1, 2, 2))[:, 0]

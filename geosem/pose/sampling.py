@@ -79,18 +79,20 @@ def _tail_cdf(tail: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 def _tail_arrivals(cdf, total, mass, rounds: int, draws: int, generator):
     """First arrivals of the tail's Poisson events: ``time, label [B, R, C]``, horizon ``[B, R]``."""
+    from geosem.matching import exponential, rand, randint
+
     b = cdf.shape[0]
     dev = cdf.device
-    r = torch.randint(0, 2**_Q_BITS, (b, rounds * draws), generator=generator, device=dev)
+    r = randint(2**_Q_BITS, (b, rounds * draws), generator, dev)
     r = (r % total.clamp_min(1)[:, None]).reshape(b, rounds, draws).sort(-1).values
     labels = torch.searchsorted(cdf, r.reshape(b, -1), right=True).reshape(b, rounds, draws)
     labels = labels.clamp_max(cdf.shape[1] - 1)
     first, n = _run_lengths(labels)
-    exp = torch.empty(b, rounds, draws + 1, device=dev).exponential_(generator=generator)
+    exp = exponential((b, rounds, draws + 1), generator, dev)
     has_tail = (total > 0)[:, None]
     horizon = torch.where(has_tail, exp.sum(-1) / mass.clamp_min(1e-30)[:, None],
                           torch.full((b, rounds), float("inf"), device=dev))
-    u = torch.rand(b, rounds, draws, generator=generator, device=dev)
+    u = rand((b, rounds, draws), generator, dev)
     frac = -torch.expm1(torch.log1p(-u) / n.clamp_min(1).float())  # min of n uniforms
     time = torch.where(first & has_tail[..., None], horizon[..., None] * frac,
                        torch.full_like(frac, float("inf")))
@@ -105,12 +107,14 @@ def head_tail_rounds(
     Returns the indices and ``ok [B]``: False where some round's race was not resolved within
     its ``tail_draws`` tail events (the caller redraws those samples).
     """
+    from geosem.matching import exponential
+
     b, m = prob.shape
     p_head = prob.gather(1, head)
     tail = prob.scatter(1, head, torch.zeros_like(p_head))
     cdf, total = _tail_cdf(tail)
     t_tail, lab_tail, horizon = _tail_arrivals(cdf, total, tail.sum(1), rounds, tail_draws, generator)
-    e = torch.empty(b, rounds, head.shape[1], device=prob.device).exponential_(generator=generator)
+    e = exponential((b, rounds, head.shape[1]), generator, prob.device)
     pos_head = (p_head > 0)[:, None, :]
     t_head = torch.where(pos_head, e / p_head.clamp_min(1e-38)[:, None, :], torch.full_like(e, float("inf")))
     times = torch.cat([t_head, t_tail], dim=-1)
@@ -127,8 +131,12 @@ def draw_rounds(
 ) -> torch.Tensor:
     """``[B, rounds, num]`` flat cell indices into ``P [B, Ns, Ng]``, each round a draw without replacement.
 
-    ``tail_draws``: tail events per round for ``head_tail`` (0: ``num``).
+    ``tail_draws``: tail events per round for ``head_tail`` (0: ``num``). ``generator``: one
+    generator, or one per sample (a list of ``B``: a sample's draw then does not depend on its
+    batch, :func:`geosem.matching.per_sample`).
     """
+    from geosem.matching import select_generators
+
     check_sampler(sampler)
     b, ns, ng = P.shape
     flat = P.reshape(b, ns * ng)
@@ -138,5 +146,5 @@ def draw_rounds(
     idx, ok = head_tail_rounds(flat, head, num, rounds, tail_draws or num, generator)
     if not bool(ok.all()):  # the one host sync: a rare redraw of unresolved samples
         bad = (~ok).nonzero()[:, 0]
-        idx[bad] = gumbel_rounds(flat[bad], num, rounds, generator)
+        idx[bad] = gumbel_rounds(flat[bad], num, rounds, select_generators(generator, bad.tolist()))
     return idx

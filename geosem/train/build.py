@@ -22,9 +22,22 @@ def bind_run_device(cfg, log: logging.Logger | None = None):
     """
     from devices import bind_device, describe_choice
 
+    log = log or logging.getLogger("geosem.train")
+    apply_threads(cfg, log)
     dev = bind_device(str(cfg.run.device))
-    (log or logging.getLogger("geosem.train")).info("%s", describe_choice(dev))
+    log.info("%s", describe_choice(dev))
     return dev
+
+
+def apply_threads(cfg, log: logging.Logger | None = None) -> None:
+    """``run.threads > 0``: set torch's intra-op CPU threads (the thread count changes the float
+    reduction order, so it is part of the machine fingerprint, devices/fingerprint.py)."""
+    n = int(cfg.run.threads)
+    if n < 0:
+        raise ValueError(f"run.threads={n}: expected 0 (torch's default) or a positive thread count")
+    if n and torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+        (log or logging.getLogger("geosem.train")).info("run.threads=%d: torch intra-op threads set to %d", n, n)
 
 
 def make_accelerator(dev, **kwargs):
@@ -108,6 +121,17 @@ class EpochSeeded(torch.utils.data.Dataset):
 def draw_seeds(seed: int, step: int, index: torch.Tensor) -> torch.Tensor:
     """``[B]`` int64 seeds of the loss's per-sample draws: ``mix_seed(run seed, step, dataset index)``."""
     return torch.tensor([mix_seed(seed, step, i) for i in index.reshape(-1).tolist()], dtype=torch.int64)
+
+
+EVAL_DRAW_KEYS = {"no_ransac": 0x5A11, "ransac": 0x2A5C}  # solver mode -> its part of the eval draw seed
+
+
+def eval_draw_seeds(seed: int, index: torch.Tensor, mode: str) -> torch.Tensor:
+    """``[B]`` int64 seeds of the pose solver's per-sample draws in evaluation and validation:
+    ``mix_seed(eval.seed, dataset index, solver mode)``, so a sample's pose depends neither on its
+    batch (size, neighbours, position) nor on the process that solves it."""
+    key = EVAL_DRAW_KEYS[mode]
+    return torch.tensor([mix_seed(seed, i, key) for i in index.reshape(-1).tolist()], dtype=torch.int64)
 
 
 def worker_init(worker_id: int) -> None:

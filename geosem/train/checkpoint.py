@@ -276,7 +276,12 @@ def find_resumable(run_dir: Path, rank: int = 0, need_rng: bool = False
 
 
 def load_model_weights(model: torch.nn.Module, weights: dict[str, torch.Tensor], where: str) -> None:
-    """Load trainable weights; refuse missing or unexpected keys (frozen ones may be absent)."""
+    """Load trainable weights; refuse missing or unexpected keys (frozen ones may be absent).
+    Old layouts are upgraded first (:func:`geosem.models.legacy.upgrade_legacy_weights`: removed
+    zero-gradient parameters are dropped, named in a log line)."""
+    from geosem.models.legacy import upgrade_legacy_weights
+
+    weights = upgrade_legacy_weights(model, weights, where)
     own = dict(model.state_dict())
     unexpected = sorted(set(weights) - set(own))
     if unexpected:

@@ -3,18 +3,21 @@
 A run is a run directory (its latest checkpoint is used, or ``--step``) or a checkpoint
 directory (``.../checkpoints/step_XXXXXXXX``). Reported:
 
+One sign convention with ``geosem compare``: B is the reference and every difference is
+``A - B``; relative differences are relative to B.
+
 - **weights**, per tensor group (the top-level module of the parameter name: ``encoder``,
   ``lifter``, ``ground``, ...): the largest absolute difference, the largest relative difference
-  ``max|a - b| / max|a|`` of a tensor, and the tensor where it is; tensors present in one run
+  ``max|a - b| / max|b|`` of a tensor, and the tensor where it is; tensors present in one run
   only are listed;
 - **loss curves**: every ``train/loss/*`` scalar both runs logged to TensorBoard (``<run>/tb``),
   at the steps both logged: the largest absolute and relative difference and the step;
 - **metrics**: every numeric metric of the checkpoint's ``geosem eval`` folder on ``--split``
   (``<run>/eval/<checkpoint>_<split>/metrics.json``; ``--evaluate`` runs the evaluation, without
-  RANSAC, where it is missing), per RANSAC
-  mode: A, B and B - A; for the mean localisation and yaw errors also a paired bootstrap 95 %
-  interval of B - A over the samples (``geosem.analysis.bootstrap``, from the two
-  ``predictions.csv``).
+  RANSAC, where it is missing), per RANSAC mode, in ``geosem compare``'s columns (``metric | A |
+  B | A - B | 95 % CI | excludes 0 | samples``); the mean localisation and yaw errors get a
+  paired bootstrap 95 % interval of A - B over the samples (``geosem.analysis.bootstrap``, from
+  the two ``predictions.csv``). Without an evaluation folder the report says which run lacks one.
 
 ``--json PATH`` also writes the report as JSON. Exit status 0; 2 when a run cannot be read.
 """
@@ -29,8 +32,8 @@ HELP = "compare two runs: weight differences per tensor group, loss curves, eval
 
 
 def add_arguments(p) -> None:
-    p.add_argument("run_a", help="run directory or checkpoint directory (the reference)")
-    p.add_argument("run_b", help="run directory or checkpoint directory")
+    p.add_argument("run_a", help="run directory or checkpoint directory")
+    p.add_argument("run_b", help="run directory or checkpoint directory (the reference: differences are A - B)")
     p.add_argument("--step", type=int, default=None, help="checkpoint step of both runs (default: latest)")
     p.add_argument("--split", default="test", help="evaluation split to compare (default test)")
     p.add_argument("--evaluate", action="store_true",
@@ -69,7 +72,7 @@ def weight_differences(a: dict, b: dict) -> dict:
         if ta.shape != tb.shape:
             raise ValueError(f"tensor {k}: shape {tuple(ta.shape)} in A, {tuple(tb.shape)} in B")
         diff = float((ta - tb).abs().max()) if ta.numel() else 0.0
-        scale = float(ta.abs().max()) if ta.numel() else 0.0
+        scale = float(tb.abs().max()) if tb.numel() else 0.0
         rel = diff / scale if scale > 0 else (0.0 if diff == 0 else math.inf)
         g = groups.setdefault(tensor_group(k), {"max_abs": 0.0, "max_rel": 0.0, "worst": "", "tensors": 0})
         g["tensors"] += 1
@@ -106,7 +109,7 @@ def curve_differences(ca: dict, cb: dict) -> dict[str, dict]:
             continue
         diffs = [(abs(ca[tag][s] - cb[tag][s]), s) for s in steps]
         d, s = max(diffs)
-        rel = max(abs(ca[tag][t] - cb[tag][t]) / max(abs(ca[tag][t]), 1e-30) for t in steps)
+        rel = max(abs(ca[tag][t] - cb[tag][t]) / max(abs(cb[tag][t]), 1e-30) for t in steps)
         out[tag] = {"steps": len(steps), "max_abs": d, "at_step": s, "max_rel": rel}
     return out
 
@@ -154,7 +157,7 @@ def per_sample_errors(path: Path) -> dict[str, tuple[float, float]]:
 
 
 def error_intervals(da: Path | None, db: Path | None) -> dict[str, dict]:
-    """Per RANSAC mode: B - A of the mean localisation / yaw error with its paired bootstrap
+    """Per RANSAC mode: A - B of the mean localisation / yaw error with its paired bootstrap
     95 % interval (``geosem.analysis.bootstrap``) over the samples both runs predicted."""
     from geosem.analysis.bootstrap import paired_bootstrap
 
@@ -170,9 +173,9 @@ def error_intervals(da: Path | None, db: Path | None) -> dict[str, dict]:
         if not ids:
             continue
         for i, name in enumerate(("loc_mean_m", "ori_mean_deg")):
-            d = paired_bootstrap([eb[k][i] for k in ids], [ea[k][i] for k in ids])
-            out.setdefault(mode, {})[name] = {"b_minus_a": d.diff, "ci95": [d.ci_low, d.ci_high],
-                                              "n_samples": d.n_samples}
+            d = paired_bootstrap([ea[k][i] for k in ids], [eb[k][i] for k in ids])
+            out.setdefault(mode, {})[name] = {"a_minus_b": d.diff, "ci95": [d.ci_low, d.ci_high],
+                                              "excludes_zero": d.excludes_zero(), "n_samples": d.n_samples}
     return out
 
 
@@ -182,7 +185,7 @@ def metric_differences(ma: dict, mb: dict) -> dict[str, dict]:
         for k in sorted(set(ma[mode]) & set(mb[mode])):
             a, b = ma[mode][k], mb[mode][k]
             if isinstance(a, (int, float)) and isinstance(b, (int, float)):
-                out.setdefault(mode, {})[k] = {"a": a, "b": b, "b_minus_a": b - a}
+                out.setdefault(mode, {})[k] = {"a": a, "b": b, "a_minus_b": a - b}
     return out
 
 
@@ -199,6 +202,7 @@ def compare_runs(run_a: Path, run_b: Path, step: int | None = None, split: str =
         "intervals": error_intervals(da, db),
         "eval_dirs": [str(da) if da else None, str(db) if db else None],
         "split": split,
+        "difference": "A - B",
     }
 
 
@@ -216,18 +220,32 @@ def format_report(rep: dict) -> str:
     for tag, d in rep["loss_curves"].items():
         lines.append(f"  {tag:<28} {d['steps']:>4} steps  max |a-b| {d['max_abs']:.3e} at step {d['at_step']}"
                      f"  max rel {d['max_rel']:.3e}")
-    lines += ["", f"metrics ({rep['split']}: {rep['eval_dirs'][0]} vs {rep['eval_dirs'][1]})"]
-    if not rep["metrics"]:
-        lines.append("  none in common (run `geosem eval` on both checkpoints, or pass --evaluate)")
-    for mode, ms in rep["metrics"].items():
-        lines.append(f"  {mode}: {'metric':<22}{'A':>12}{'B':>12}{'B - A':>12}")
-        for k, d in ms.items():
-            lines.append(f"    {k:<28}{d['a']:>12.4g}{d['b']:>12.4g}{d['b_minus_a']:>12.3g}")
-    for mode, ms in rep.get("intervals", {}).items():
-        for k, d in ms.items():
-            lines.append(f"  {mode} {k}: B - A {d['b_minus_a']:+.4g}, paired bootstrap 95 % interval "
-                         f"[{d['ci95'][0]:+.4g}, {d['ci95'][1]:+.4g}] over {d['n_samples']} samples")
+    lines += [""] + metric_lines(rep)
     return "\n".join(lines)
+
+
+def metric_lines(rep: dict) -> list[str]:
+    """The metrics section: ``geosem compare``'s columns per RANSAC mode, or which run has no
+    evaluation folder (never a ``None``)."""
+    da, db = rep["eval_dirs"]
+    if da is None or db is None:
+        lacking = " and ".join(f"{side} ({rep[side.lower()]})" for side, d in (("A", da), ("B", db)) if d is None)
+        return [f"metrics ({rep['split']}): no evaluation folder for {lacking}; run `geosem eval` on the "
+                f"checkpoint, or pass --evaluate"]
+    lines = [f"metrics ({rep['split']}): A = {da}, B = {db}"]
+    if not rep["metrics"]:
+        return lines + ["  none in common"]
+    for mode, ms in rep["metrics"].items():
+        iv = rep.get("intervals", {}).get(mode, {})
+        lines += ["", f"{mode}:", "| metric | A | B | A - B | 95 % CI | excludes 0 | samples |",
+                  "| --- | ---: | ---: | ---: | --- | --- | ---: |"]
+        for k, d in ms.items():
+            ci, excl, n = "", "", ""
+            if k in iv:
+                lo, hi = iv[k]["ci95"]
+                ci, excl, n = f"[{lo:+.4g}, {hi:+.4g}]", "yes" if iv[k]["excludes_zero"] else "no", iv[k]["n_samples"]
+            lines.append(f"| {k} | {d['a']:.4g} | {d['b']:.4g} | {d['a_minus_b']:+.4g} | {ci} | {excl} | {n} |")
+    return lines
 
 
 def run(args) -> int:

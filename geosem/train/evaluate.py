@@ -21,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from geosem.train.build import mix_seed
+from geosem.train.build import eval_draw_seeds
 
 
 def to_device(batch: dict, device: torch.device) -> dict:
@@ -93,17 +93,24 @@ def map_split(model, loader, accelerator, per_batch, max_batches: int = 0, progr
     return [unique[k] for k in sorted(unique, key=lambda k: (str(k[0]), k[1]))]
 
 
-def pose_rows(model, seed: int, modes: tuple[bool, ...], device):
-    """``per_batch`` of :func:`map_split` solving the pose once per RANSAC mode (``_key`` = mode).
+def solver_generators(seed: int, batch: dict, mode: str, device) -> list[torch.Generator]:
+    """One generator per sample of ``batch`` for solver ``mode``, seeded with ``(seed, dataset
+    index, mode)`` (:func:`geosem.train.build.eval_draw_seeds`): a sample's pose is the same at
+    any ``eval.batch_size``, on any number of processes, and whether the mode runs alone or next
+    to the other (the same mechanism as the training loss's per-sample draws)."""
+    from geosem.losses.reduce import sample_generators
 
-    Each mode's generator is seeded from ``(seed, first index of the batch)``, so a mode gives the
-    same rows whether it runs alone or next to the other."""
+    return sample_generators(eval_draw_seeds(seed, batch["_index"], mode), device)
+
+
+def pose_rows(model, seed: int, modes: tuple[bool, ...], device):
+    """``per_batch`` of :func:`map_split` solving the pose once per RANSAC mode (``_key`` = mode),
+    with per-sample draws (:func:`solver_generators`)."""
 
     def per_batch(pred, batch) -> list[dict]:
         out = []
         for ransac in modes:
-            generator = torch.Generator(device=device)
-            generator.manual_seed(mix_seed(seed, int(batch["_index"][0])))
+            generator = solver_generators(seed, batch, MODES[int(bool(ransac))], device)
             pose, ok = call_predict_pose(model, pred, batch, ransac, generator)
             out += [{**r, "_key": ransac} for r in _rows(pose, ok, batch)]
         return out
@@ -125,7 +132,7 @@ def predict_split_modes(model, loader, accelerator, modes: tuple[bool, ...], see
 
 def mode_rows(model, seed: int, modes: tuple[str, ...], device, on_batch=None):
     """``per_batch`` of :func:`map_split` for solver modes by name (:data:`MODES`; ``_key`` = mode),
-    seeded like :func:`pose_rows`; ``on_batch(batch, pred, poses)`` (``poses``: mode -> ``(SE2, ok)``)
+    with per-sample draws like :func:`pose_rows`; ``on_batch(batch, pred, poses)`` (``poses``: mode -> ``(SE2, ok)``)
     sees every batch of this process (for figures)."""
     unknown = [m for m in modes if m not in MODES]
     if unknown or not modes:
@@ -134,8 +141,7 @@ def mode_rows(model, seed: int, modes: tuple[str, ...], device, on_batch=None):
     def per_batch(pred, batch) -> list[dict]:
         poses, out = {}, []
         for mode in modes:
-            generator = torch.Generator(device=device)
-            generator.manual_seed(mix_seed(seed, int(batch["_index"][0])))
+            generator = solver_generators(seed, batch, mode, device)
             poses[mode] = call_predict_pose(model, pred, batch, mode == "ransac", generator)
             out += [{**r, "_key": mode} for r in _rows(*poses[mode], batch)]
         if on_batch is not None:
@@ -353,8 +359,11 @@ def run_evaluation(ckpt: str | Path, split: str = "test", modes: tuple[str, ...]
             (out / mode / "metrics.json").write_text(strict_json(results[mode]))
         if collector is not None:
             figures = write_figures(out, rows_by_mode, collector.samples, kitti)
+        from devices.fingerprint import machine_fingerprint
+
         meta = {"checkpoint": str(ckpt), "split": name, "split_arg": split, "dataset": cfg.data.dataset,
-                "device": str(acc.device)}
+                "device": str(acc.device), "batch_size": int(cfg.eval.batch_size),
+                "processes": int(acc.num_processes), "fingerprint": machine_fingerprint(str(acc.device))}
         (out / "metrics.json").write_text(strict_json({**results, "meta": meta}))
         md = markdown_table({f"{checkpoint_label(ckpt)} {name} ({m})": v for m, v in results.items()})
         (out / "metrics.md").write_text(md + figure_links(out, figures))

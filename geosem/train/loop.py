@@ -240,13 +240,14 @@ class Trainer:
     # ---- validation and checkpoints -------------------------------------------------------
     def validate(self) -> dict[str, float]:
         """Metrics of the validation split (``loc_mean_m``, ``n_failed``, ...; see metrics.py)."""
-        loader = build.eval_loader(self.cfg, self.val_set, self.acc.num_processes, self.acc.process_index,
-                                   self.cfg.eval.batch_size)
         n = self.cfg.train.val_max_samples
-        max_batches = -(-n // (self.cfg.eval.batch_size * self.acc.num_processes)) if n > 0 else 0
+        val = self.val_set  # the first n samples exactly: the set does not depend on batch or process count
+        val = torch.utils.data.Subset(val, range(n)) if 0 < n < len(val) else val
+        loader = build.eval_loader(self.cfg, val, self.acc.num_processes, self.acc.process_index,
+                                   self.cfg.eval.batch_size)
         samples = VizCollector(self.cfg.train.val_images, self.cfg) if self._log_images() else None
         rows = predict_modes(self.unwrapped, loader, self.acc, ("no_ransac",), self.cfg.eval.seed,
-                             max_batches, progress=self.cfg.train.progress, on_batch=samples,
+                             progress=self.cfg.train.progress, on_batch=samples,
                              desc="validation")["no_ransac"]
         if samples is not None:
             self.tb.sample_figures("val/sample", samples.samples, self.state.global_step)
