@@ -182,7 +182,7 @@ def seed_train_loader(loader: torch.utils.data.DataLoader, seed: int, rank: int,
 
 def eval_loader(cfg, dataset, processes: int, rank: int, batch_size: int) -> torch.utils.data.DataLoader:
     sampler = EvalSampler(len(dataset), processes, rank)
-    indexed = Indexed(dataset)
+    indexed = Indexed(dataset, mix_seed(cfg.eval.seed, 0xE7A1))
     workers = int(cfg.data.num_workers)
     generator = torch.Generator()  # iter() draws from it, not from torch's global generator
     generator.manual_seed(mix_seed(cfg.eval.seed, rank))
@@ -192,16 +192,26 @@ def eval_loader(cfg, dataset, processes: int, rank: int, batch_size: int) -> tor
 
 
 class Indexed(torch.utils.data.Dataset):
-    """Adds ``_index`` (the dataset index) to every sample, for the de-duplicating gather."""
+    """Adds ``_index`` (the dataset index) to every sample, for the de-duplicating gather.
 
-    def __init__(self, dataset):
-        self.dataset = dataset
+    With ``seed``, sample ``i`` is loaded under torch's RNG seeded with ``(seed, i)`` (the caller's
+    RNG state restored): a split whose samples draw an augmentation (the training split's random
+    yaw roll, when evaluated) then gives the same sample in every evaluation, at any batch size
+    and on any process (val / test samples carry fixed per-sample rolls in any case)."""
+
+    def __init__(self, dataset, seed: int | None = None):
+        self.dataset, self.seed = dataset, seed
 
     def __len__(self) -> int:
         return len(self.dataset)
 
     def __getitem__(self, i: int) -> dict:
-        item = dict(self.dataset[i])
+        if self.seed is None:
+            item = dict(self.dataset[i])
+        else:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(mix_seed(self.seed, i))
+                item = dict(self.dataset[i])
         item["_index"] = torch.tensor(i)
         return item
 

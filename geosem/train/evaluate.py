@@ -61,13 +61,27 @@ def _progress(loader, enabled: bool, desc: str, total: int):
     return tqdm(loader, desc=desc, total=total, unit="batch", leave=False, dynamic_ncols=True, disable=None)
 
 
+def sample_slices(batch: dict):
+    """The one-sample batches of ``batch`` (tensors and lists sliced ``[i:i + 1]``)."""
+    n = len(batch["_index"])
+    for i in range(n):
+        yield {k: v[i:i + 1] if torch.is_tensor(v) or isinstance(v, (list, tuple)) else v
+               for k, v in batch.items()}
+
+
 @torch.no_grad()
 def map_split(model, loader, accelerator, per_batch, max_batches: int = 0, progress: bool = False,
-              desc: str = "eval") -> list[dict]:
+              desc: str = "eval", sample_forward: bool = False) -> list[dict]:
     """One forward per batch; ``per_batch(pred, batch) -> rows`` (inside the FP32 region) on every
     process; the rows of all processes, de-duplicated on ``(row.get('_key'), row['_index'])`` and
     sorted by dataset index. The one evaluation loop: poses and diagnostics both go through it.
-    ``progress``: a bar over the batches on the main process when stderr is a TTY."""
+    ``progress``: a bar over the batches on the main process when stderr is a TTY.
+
+    ``sample_forward`` (``eval.sample_forward``): the forward and ``per_batch`` run on each sample
+    of the batch alone. The solver's draws are per sample in any case, but a batched forward's
+    float rounding depends on the batch shape (GEMM / convolution kernels are chosen by shape);
+    one sample at a time, a sample's row is bit-identical at any ``eval.batch_size`` and on any
+    number of processes (docs/training.md, "Reproducibility contract"), at the cost of batching."""
     from accelerate.utils import gather_object
 
     from devices import fp32_region
@@ -82,9 +96,10 @@ def map_split(model, loader, accelerator, per_batch, max_batches: int = 0, progr
         if max_batches and b >= max_batches:
             break
         batch = to_device(batch, device)
-        pred = model(batch)
-        with fp32_region(pred, device=device) as pred:
-            local += per_batch(pred, batch)
+        for part in (sample_slices(batch) if sample_forward else (batch,)):
+            pred = model(part)
+            with fp32_region(pred, device=device) as pred:
+                local += per_batch(pred, part)
     if batches is not loader:
         batches.close()
     model.train(was_training)
@@ -152,10 +167,12 @@ def mode_rows(model, seed: int, modes: tuple[str, ...], device, on_batch=None):
 
 
 def predict_modes(model, loader, accelerator, modes: tuple[str, ...], seed: int, max_batches: int = 0,
-                  progress: bool = False, on_batch=None, desc: str = "eval") -> dict[str, list[dict]]:
-    """Rows of every sample per solver mode by name, from one forward per batch (:func:`mode_rows`)."""
+                  progress: bool = False, on_batch=None, desc: str = "eval",
+                  sample_forward: bool = False) -> dict[str, list[dict]]:
+    """Rows of every sample per solver mode by name, from one forward per batch (:func:`mode_rows`;
+    ``sample_forward``: see :func:`map_split`)."""
     per_batch = mode_rows(model, seed, modes, accelerator.device, on_batch)
-    rows = map_split(model, loader, accelerator, per_batch, max_batches, progress, desc)
+    rows = map_split(model, loader, accelerator, per_batch, max_batches, progress, desc, sample_forward)
     out: dict[str, list[dict]] = {m: [] for m in modes}
     for r in rows:
         out[r.pop("_key")].append(r)
@@ -346,7 +363,7 @@ def run_evaluation(ckpt: str | Path, split: str = "test", modes: tuple[str, ...]
     collector = VizCollector(viz, cfg) if viz > 0 else None
     log.info("evaluating %s on %s (%d samples; %s) -> %s", ckpt, name, len(dataset), ", ".join(modes), out)
     rows_by_mode = predict_modes(model, loader, acc, modes, cfg.eval.seed, progress=progress,
-                                 on_batch=collector, desc=f"eval {name}")
+                                 on_batch=collector, desc=f"eval {name}", sample_forward=cfg.eval.sample_forward)
     results: dict[str, dict] = {}
     for mode, rows in rows_by_mode.items():
         if len(rows) != len(dataset):
@@ -363,7 +380,7 @@ def run_evaluation(ckpt: str | Path, split: str = "test", modes: tuple[str, ...]
 
         meta = {"checkpoint": str(ckpt), "split": name, "split_arg": split, "dataset": cfg.data.dataset,
                 "device": str(acc.device), "batch_size": int(cfg.eval.batch_size),
-                "processes": int(acc.num_processes), "fingerprint": machine_fingerprint(str(acc.device))}
+                "processes": int(acc.num_processes), "sample_forward": bool(cfg.eval.sample_forward), "fingerprint": machine_fingerprint(str(acc.device))}
         (out / "metrics.json").write_text(strict_json({**results, "meta": meta}))
         md = markdown_table({f"{checkpoint_label(ckpt)} {name} ({m})": v for m, v in results.items()})
         (out / "metrics.md").write_text(md + figure_links(out, figures))

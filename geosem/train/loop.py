@@ -247,8 +247,8 @@ class Trainer:
                                    self.cfg.eval.batch_size)
         samples = VizCollector(self.cfg.train.val_images, self.cfg) if self._log_images() else None
         rows = predict_modes(self.unwrapped, loader, self.acc, ("no_ransac",), self.cfg.eval.seed,
-                             progress=self.cfg.train.progress, on_batch=samples,
-                             desc="validation")["no_ransac"]
+                             progress=self.cfg.train.progress, on_batch=samples, desc="validation",
+                             sample_forward=self.cfg.eval.sample_forward)["no_ransac"]
         if samples is not None:
             self.tb.sample_figures("val/sample", samples.samples, self.state.global_step)
         from geosem.train.metrics import metrics_from_rows
