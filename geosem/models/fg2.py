@@ -91,7 +91,10 @@ class GSFG2(nn.Module):
                 build_projector(m, "grd", m.planar_dim),
             )
         self.sat = SatelliteBranch(self.grid.n, build_projector(m, "sat", c))
-        self.semantic = SemanticHead(d, m.semantic_hidden, m.num_classes)
+        # the semantic head feeds the semantic loss only: without it, it would never learn
+        self.semantic = SemanticHead(d, m.semantic_hidden, m.num_classes) if self.cfg.loss.semantic else None
+        self.unused_modules = {} if self.semantic is not None else {
+            "semantic": "loss.semantic=false: the semantic head feeds only the semantic loss"}
         self.dustbin = nn.Parameter(torch.tensor(float(m.dustbin_init)))
         self.bf16 = str(self.cfg.train.mixed_precision) == "bf16"
 
@@ -149,8 +152,9 @@ class GSFG2(nn.Module):
             gate = {} if self.gate_key is None else {"gate": pred[self.gate_key]}
             pred["desc_grd"] = self.ground(bev, **gate)
             pred["desc_sat"] = self.sat(f_sat["appearance"])
-            pred["sem_logits_grd"] = self.semantic(pred["desc_grd"])
-            pred["sem_logits_sat"] = self.semantic(pred["desc_sat"])
+            if self.semantic is not None:
+                pred["sem_logits_grd"] = self.semantic(pred["desc_grd"])
+                pred["sem_logits_sat"] = self.semantic(pred["desc_sat"])
             n = self.grid.n
             pred["valid_sat"] = torch.ones(sat.shape[0], n, n, dtype=torch.bool, device=sat.device)
             pred["dustbin"] = self.dustbin

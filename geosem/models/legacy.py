@@ -8,7 +8,10 @@ load, the removed part dropped and named in a log line:
   (:class:`geosem.models.planar.PlanarBlock`) -> ``<block>.q_bias`` and ``<block>.v_bias``; its key
   third is dropped (the softmax ignores a bias added to every key's score);
 - the bias of a convolution followed by an instance norm (DenseFlow's ``RefineNet``; a module
-  with a ``cancelled_bias`` attribute naming why): dropped (the norm subtracts it).
+  with a ``cancelled_bias`` attribute naming why): dropped (the norm subtracts it);
+- the weights of a module the model no longer builds because its config leaves it unused (the
+  model's ``unused_modules``: top-level name -> why; the FG^2 family's semantic head under
+  ``loss.semantic=false``): dropped.
 """
 
 from __future__ import annotations
@@ -25,7 +28,15 @@ def upgrade_legacy_weights(model: nn.Module, weights: dict, where: str, log=None
     log = log or logging.getLogger("geosem.train")
     modules = dict(model.named_modules())
     out = dict(weights)
-    for key in list(weights):
+    unused = getattr(model, "unused_modules", {}) or {}
+    for top, why in unused.items():
+        gone = sorted(k for k in out if k.split(".", 1)[0] == top)
+        if gone and top not in modules:
+            for k in gone:
+                out.pop(k)
+            log.info("%s: dropped %d tensor(s) of %s (%s), which this model does not build: %s", where,
+                     len(gone), top, why, ", ".join(gone))
+    for key in list(out):
         prefix, _, leaf = key.rpartition(".")
         module = modules.get(prefix)
         if isinstance(module, nn.Linear) and leaf == "bias" and module.bias is None:
