@@ -35,6 +35,7 @@ COMMANDS = {
     "compare": "geosem.analysis.cli_compare",
     "study": "geosem.analysis.cli_study",
     "compare-runs": "geosem.train.compare_runs",
+    "replay": "geosem.train.replay",
     "demo": "geosem.train.demo",
 }
 

@@ -6,13 +6,9 @@ pose term from the first step); a BF16 run repeats bit for bit;
 ``geosem compare-runs`` reports the FP32 vs BF16 difference. One intra-op thread everywhere (the
 thread count changes reduction order).
 
-Tolerance (docs/training.md): after 4 Adam steps at lr 1e-4 every weight and buffer agrees to
-1e-6 (measured at 6 steps: <= 3e-8; fg2 projector at 4 steps: <= 2e-7, a BatchNorm running
-variance) except the attention **key bias**: its gradient is zero in exact arithmetic (a softmax
-ignores a constant added to all keys' scores), so Adam turns float rounding noise into steps of up
-to about ``lr`` each (bias-corrected Adam at 4 steps: <= 1.01 lr); each run moves it by at most
-``lr x steps``, so two runs differ by at most ``2 lr x steps`` (measured with the fg2 projector:
-6.2e-4 > lr x steps).
+Tolerance (docs/training.md): after 6 Adam steps at lr 1e-4 every weight and buffer agrees to
+1e-5, every tensor, no exception. (The attention key bias, whose gradient was identically zero
+and which Adam moved by rounding noise, is gone: tests/test_models_zero_grad.py.)
 """
 
 import json
@@ -28,7 +24,7 @@ from safetensors.torch import load_file
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow  # 9 training subprocesses, 3 of them torchrun launches of 2 processes
-STEPS, LR = 4, 1.0e-4
+STEPS, LR, TOL = 6, 1.0e-4, 1.0e-5
 ARGS = [f"train.max_steps={STEPS}", "train.val_every=-1", "train.image_every=0", "train.ckpt_every=0",
         "train.log_every=1", "run.deterministic=true", f"train.lr={LR}",
         "data.root=data_cache/synth_tiny/VIGOR"]  # under the test's working directory (tests/conftest.py)
@@ -78,20 +74,12 @@ def runs(tmp_path_factory):
     return out
 
 
-def _key_bias(name: str, t: torch.Tensor) -> slice | None:
-    """The key third of a fused ``qkv`` bias ``[3 D]``."""
-    return slice(t.numel() // 3, 2 * t.numel() // 3) if name.endswith("qkv.bias") else None
-
-
 def _assert_same_weights(one: dict[str, torch.Tensor], two: dict[str, torch.Tensor]) -> None:
+    """Every tensor within :data:`TOL`, no exception."""
     assert sorted(one) == sorted(two)
-    for k, a in one.items():
-        d = (a.double() - two[k].double()).abs()
-        kb = _key_bias(k, a)
-        if kb is not None:
-            assert float(d[kb].max()) <= 2 * LR * STEPS * 1.01, k
-            d[kb] = 0
-        assert float(d.max()) <= 1e-6, (k, float(d.max()))
+    worst = {k: float((a.double() - two[k].double()).abs().max()) for k, a in one.items()}
+    beyond = {k: d for k, d in worst.items() if d > TOL}
+    assert not beyond, beyond
 
 
 def test_two_processes_give_the_one_process_weights(runs):
@@ -119,7 +107,7 @@ def test_two_processes_give_the_one_process_training_with_denseflow(runs):
     <= 0.08: Adam's normalised steps turn the float noise of small gradients into weight noise, more
     than for FG^2 at these loss scales; a real divergence moves weights by ~lr a step), except the
     conv biases right before an instance norm (``fnet``/``cnet`` ``stem``): their gradient is zero in
-    exact arithmetic, so as the key bias above they may differ by up to 2 lr x steps."""
+    exact arithmetic (removed: tests/test_models_zero_grad.py), every tensor."""
     a, b = _loss_curve(runs["denseflow"]), _loss_curve(runs["denseflow_2proc"])
     assert sorted(a) == sorted(b) and {"train/loss/conf", "train/loss/pose"} <= set(a)
     for k, va in a.items():
@@ -129,8 +117,7 @@ def test_two_processes_give_the_one_process_training_with_denseflow(runs):
     assert sorted(one) == sorted(two)
     for k, w in one.items():
         d = float((w.double() - two[k].double()).abs().max())
-        zero_grad = k.startswith(("fnet.stem.", "cnet.stem.")) and k.endswith(".bias")
-        assert d <= (2 * 1.01 if zero_grad else 0.25) * LR * STEPS, (k, d)
+        assert d <= 0.25 * LR * STEPS, (k, d)
 
 
 def test_bf16_run_repeats_bit_for_bit(runs):
@@ -147,13 +134,16 @@ def test_compare_runs_reports_fp32_against_bf16(runs, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "weights (per tensor group)" in out and "train/loss/total" in out and "loc_mean_m" in out
     rep = json.loads(js.read_text())
-    assert set(rep["metrics"]["no_ransac"]["loc_mean_m"]) == {"a", "b", "b_minus_a"}
+    assert set(rep["metrics"]["no_ransac"]["loc_mean_m"]) == {"a", "b", "a_minus_b"}
     iv = rep["intervals"]["no_ransac"]["loc_mean_m"]
-    assert iv["ci95"][0] <= iv["b_minus_a"] <= iv["ci95"][1]
-    assert abs(iv["b_minus_a"] - rep["metrics"]["no_ransac"]["loc_mean_m"]["b_minus_a"]) < 1e-3
+    assert iv["ci95"][0] <= iv["a_minus_b"] <= iv["ci95"][1]
+    assert abs(iv["a_minus_b"] - rep["metrics"]["no_ransac"]["loc_mean_m"]["a_minus_b"]) < 1e-3
+    assert "| metric | A | B | A - B | 95 % CI | excludes 0 | samples |" in out  # geosem compare's columns
     assert max(g["max_abs"] for g in rep["weights"]["groups"].values()) > 1e-6  # BF16 features differ
     assert rep["loss_curves"]["train/loss/total"]["steps"] == STEPS
     assert main(["compare-runs", str(runs["bf16"]), str(runs["bf16_again"]), "--json", str(js)]) == 0
+    out = capsys.readouterr().out
+    assert "None" not in out and "no evaluation folder for A" in out and "and B" in out
     rep = json.loads(js.read_text())
     assert all(g["max_abs"] == 0 for g in rep["weights"]["groups"].values())
     assert all(c["max_abs"] == 0 for c in rep["loss_curves"].values())

@@ -288,6 +288,12 @@ def _start(cfg, run_dir: Path, resume, stop_at_step: int, extend: bool, lock):
     extended = _check_resumed_config(ckpt, cfg, extend) if ckpt is not None else []
     check_writable(run_dir)
     moved = _set_aside_newer(run_dir, ckpt) if skipped and lock is not None else []
+    from devices import set_deterministic
+    from geosem.train.build import apply_threads
+
+    apply_threads(cfg)  # before env.json: its machine fingerprint records the threads and the
+    if cfg.run.deterministic:  # deterministic flags the run computes with
+        set_deterministic(True)
     if is_main:
         save_resolved(cfg, run_dir)
         write_environment(run_dir, str(cfg.run.device))
