@@ -14,6 +14,9 @@ TORCH ?= torch==2.13.0
 TORCH_INDEX ?=
 ARGS ?=
 LOGDIR ?= runs
+# CPU threads of `make demo` (intra-op, OpenMP, MKL): the thread count changes the float rounding,
+# so the demo's table repeats bit for bit at the same THREADS on the same machine (docs/training.md)
+THREADS ?= 2
 
 .PHONY: setup demo train eval study geosem tensorboard test test-fast lint clean
 
@@ -29,7 +32,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/geosem demo $(ARGS)
+	OMP_NUM_THREADS=$(THREADS) MKL_NUM_THREADS=$(THREADS) $(BIN)/geosem demo $(ARGS) run.threads=$(THREADS)
 
 train: $(STAMP)
 	$(BIN)/geosem train $(ARGS)

@@ -61,9 +61,12 @@ def main() -> None:
         best_total = min(best_total, time.perf_counter() - t0)
         best_solve = min(best_solve, solve[0])
     n = len(rows) // 2
-    print(f"{n} samples, batch {args.batch}, sample_forward={args.sample_forward}: "
-          f"{1e3 * best_total / n:.1f} ms/sample in all, solvers (both modes) {1e3 * best_solve / n:.1f} ms/sample "
-          f"(best of {args.repeats})")
+    print(
+        f"{n} samples, batch {args.batch}, sample_forward={args.sample_forward}: "
+        f"{1e3 * best_total / n:.1f} ms/sample in all, "
+        f"solvers (both modes) {1e3 * best_solve / n:.1f} ms/sample "
+        f"(best of {args.repeats})"
+    )
 
 
 if __name__ == "__main__":

@@ -82,7 +82,8 @@ def format_report(report: dict[str, Any]) -> str:
 
         fp = report["fingerprint"]
         lines.append(f"machine fingerprint {summary(fp)}")
-        lines.append(f"  CPU ISA flags: {' '.join(fp['cpu']['isa_flags']) or '-'}; MKL: {fp['torch'].get('mkl', 'no')}; "
+        isa = " ".join(fp["cpu"]["isa_flags"]) or "-"
+        lines.append(f"  CPU ISA flags: {isa}; MKL: {fp['torch'].get('mkl', 'no')}; "
                      f"LAPACK: {fp['torch'].get('lapack', '?')}")
     env = report["env"]
     lines.append(f"TORCH_DEVICE_BACKEND_AUTOLOAD: {_or(env['TORCH_DEVICE_BACKEND_AUTOLOAD'], '<unset>')}")

@@ -26,8 +26,10 @@ from typing import Any
 
 # ISA flags of /proc/cpuinfo that decide which vector kernels run (x86: SSE / AVX / AMX ...;
 # Arm: NEON / SVE / dot products ...); the other flags (virtualisation, bugs, ...) do not
-ISA_FLAG = re.compile(r"^(sse\d?|ssse3|sse4_[12]|avx\w*|fma\w*|f16c|amx\w*|bmi\d|popcnt|"
-                      r"asimd\w*|neon|sve\w*|fp16|fphp|bf16|i8mm|dotprod|sme\d?|sme_\w+)$")
+ISA_FLAG = re.compile(
+    r"^(sse\d?|ssse3|sse4_[12]|avx\w*|fma\w*|f16c|amx\w*|bmi\d|popcnt|"
+    r"asimd\w*|neon|sve\w*|fp16|fphp|bf16|i8mm|dotprod|sme\d?|sme_\w+)$"
+)
 THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
@@ -45,8 +47,12 @@ def cpu_info(path: str = "/proc/cpuinfo") -> dict[str, Any]:
             model = value.strip()
         elif key in ("flags", "features") and not flags:
             flags = {f for f in value.split() if ISA_FLAG.match(f)}
-    return {"model": model, "machine": platform.machine(), "isa_flags": sorted(flags),
-            "logical_cpus": os.cpu_count()}
+    return {
+        "model": model,
+        "machine": platform.machine(),
+        "isa_flags": sorted(flags),
+        "logical_cpus": os.cpu_count(),
+    }
 
 
 def torch_build(torch: Any) -> dict[str, Any]:
@@ -55,14 +61,22 @@ def torch_build(torch: Any) -> dict[str, Any]:
     parsed: dict[str, str] = {}
     for line in show.splitlines():
         s = line.strip().lstrip("-").strip()
-        for name, pat in (("compiler", r"^(GCC|Clang|MSVC|clang)[^\n]*"), ("blas", r"^BLAS_INFO=(.*)"),
-                          ("lapack", r"^LAPACK_INFO=(.*)"), ("mkl", r"^Intel\(R\).*Math Kernel Library.*"),
-                          ("onednn", r"^(Intel\(R\) MKL-DNN|oneDNN|Intel\(R\) oneDNN).*"),
-                          ("openmp", r"^OpenMP.*"), ("cpu_capability_build", r"^CPU capability usage: (.*)")):
+        for name, pat in (
+            ("compiler", r"^(GCC|Clang|MSVC|clang)[^\n]*"),
+            ("blas", r"^BLAS_INFO=(.*)"),
+            ("lapack", r"^LAPACK_INFO=(.*)"),
+            ("mkl", r"^Intel\(R\).*Math Kernel Library.*"),
+            ("onednn", r"^(Intel\(R\) MKL-DNN|oneDNN|Intel\(R\) oneDNN).*"),
+            ("openmp", r"^OpenMP.*"),
+            ("cpu_capability_build", r"^CPU capability usage: (.*)"),
+        ):
             m = re.match(pat, s)
             if m and name not in parsed:
-                parsed[name] = m.group(1).strip() if m.groups() and name in (
-                    "blas", "lapack", "cpu_capability_build") else s
+                parsed[name] = (
+                    m.group(1).strip()
+                    if m.groups() and name in ("blas", "lapack", "cpu_capability_build")
+                    else s
+                )
         m = re.search(r"BLAS_INFO=([^,\s]+)", s)
         if m and "blas" not in parsed:
             parsed["blas"] = m.group(1)
@@ -70,16 +84,25 @@ def torch_build(torch: Any) -> dict[str, Any]:
         if m and "lapack" not in parsed:
             parsed["lapack"] = m.group(1)
     mkldnn = torch.backends.mkldnn
-    return {"version": torch.__version__, "git": getattr(torch.version, "git_version", None),
-            "debug": bool(getattr(torch.version, "debug", False)), **parsed,
-            "mkldnn_available": bool(mkldnn.is_available()), "mkldnn_enabled": bool(mkldnn.enabled),
-            "mkl_available": bool(torch.backends.mkl.is_available()),
-            "openmp_available": bool(torch.backends.openmp.is_available()), "config_show": show}
+    return {
+        "version": torch.__version__,
+        "git": getattr(torch.version, "git_version", None),
+        "debug": bool(getattr(torch.version, "debug", False)),
+        **parsed,
+        "mkldnn_available": bool(mkldnn.is_available()),
+        "mkldnn_enabled": bool(mkldnn.enabled),
+        "mkl_available": bool(torch.backends.mkl.is_available()),
+        "openmp_available": bool(torch.backends.openmp.is_available()),
+        "config_show": show,
+    }
 
 
 def threads(torch: Any) -> dict[str, Any]:
-    return {"intra_op": torch.get_num_threads(), "inter_op": torch.get_num_interop_threads(),
-            **{name: os.environ.get(name) for name in THREAD_VARS}}
+    return {
+        "intra_op": torch.get_num_threads(),
+        "inter_op": torch.get_num_interop_threads(),
+        **{name: os.environ.get(name) for name in THREAD_VARS},
+    }
 
 
 def _nvidia_driver() -> str | None:
@@ -90,8 +113,12 @@ def _nvidia_driver() -> str | None:
     if exe is None:
         return None
     try:
-        out = subprocess.run([exe, "--query-gpu=driver_version", "--format=csv,noheader"], capture_output=True,
-                             text=True, timeout=10)
+        out = subprocess.run(
+            [exe, "--query-gpu=driver_version", "--format=csv,noheader"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
     except (OSError, subprocess.SubprocessError):
         return None
     return out.stdout.strip().splitlines()[0] if out.returncode == 0 and out.stdout.strip() else None
@@ -108,9 +135,16 @@ def accelerator(torch: Any, device: str | None) -> dict[str, Any]:
             nccl = ".".join(map(str, torch.cuda.nccl.version()))
         except Exception:  # no NCCL in this build
             pass
-        return {"type": "cuda", "model": torch.cuda.get_device_name(index), "capability": f"{cap[0]}.{cap[1]}",
-                "driver": _nvidia_driver(), "runtime": torch.version.cuda,
-                "cudnn": torch.backends.cudnn.version(), "nccl": nccl, "count": torch.cuda.device_count()}
+        return {
+            "type": "cuda",
+            "model": torch.cuda.get_device_name(index),
+            "capability": f"{cap[0]}.{cap[1]}",
+            "driver": _nvidia_driver(),
+            "runtime": torch.version.cuda,
+            "cudnn": torch.backends.cudnn.version(),
+            "nccl": nccl,
+            "count": torch.cuda.device_count(),
+        }
     if kind == "npu":
         from devices.npu import find_cann, probe_npu
 
@@ -121,8 +155,13 @@ def accelerator(torch: Any, device: str | None) -> dict[str, Any]:
                 name = probe.module.npu.get_device_name(index)
             except Exception:  # an old torch-npu without it
                 name = None
-        return {"type": "npu", "model": name, "torch_npu": probe.version, "cann": find_cann().version,
-                "count": probe.count}
+        return {
+            "type": "npu",
+            "model": name,
+            "torch_npu": probe.version,
+            "cann": find_cann().version,
+            "count": probe.count,
+        }
     return {"type": "cpu"}
 
 
@@ -130,10 +169,12 @@ def determinism(torch: Any) -> dict[str, Any]:
     from devices.dist import deterministic_state
 
     out = dict(deterministic_state())
-    out.update(float32_matmul_precision=torch.get_float32_matmul_precision(),
-               cuda_matmul_allow_tf32=bool(torch.backends.cuda.matmul.allow_tf32),
-               cudnn_allow_tf32=bool(torch.backends.cudnn.allow_tf32),
-               mkldnn_deterministic=bool(getattr(torch.backends.mkldnn, "deterministic", False)))
+    out.update(
+        float32_matmul_precision=torch.get_float32_matmul_precision(),
+        cuda_matmul_allow_tf32=bool(torch.backends.cuda.matmul.allow_tf32),
+        cudnn_allow_tf32=bool(torch.backends.cudnn.allow_tf32),
+        mkldnn_deterministic=bool(getattr(torch.backends.mkldnn, "deterministic", False)),
+    )
     return out
 
 
@@ -176,18 +217,24 @@ def fingerprint_differences(a: dict[str, Any], b: dict[str, Any], prefix: str = 
         if isinstance(va, dict) and isinstance(vb, dict):
             out += fingerprint_differences(va, vb, name + ".")
         elif va != vb:
-            short = (lambda v: "<differs>" if k == "config_show" else v)
-            out.append(f"{name}: {short(va)} -> {short(vb)}")
+            out.append(f"{name}: <differs>" if k == "config_show" else f"{name}: {va} -> {vb}")
     return out
 
 
 def summary(fp: dict[str, Any]) -> str:
     """One line: digest, torch / BLAS / oneDNN, CPU, capability, threads, accelerator."""
     t, c, th, acc = fp["torch"], fp["cpu"], fp["threads"], fp["accelerator"]
-    dev = "cpu" if acc["type"] == "cpu" else (
-        f"{acc['type']} {acc.get('model')} (driver {acc.get('driver')}, runtime {acc.get('runtime')})"
-        if acc["type"] == "cuda" else f"npu {acc.get('model')} (torch-npu {acc.get('torch_npu')}, CANN "
-                                      f"{acc.get('cann')})")
-    return (f"{fp['digest']}: torch {t['version']} (BLAS {t.get('blas', '?')}, {t.get('onednn', 'no oneDNN')}), "
-            f"CPU {c['model']} [{c['torch_capability']}], threads {th['intra_op']} intra-op / "
-            f"{th['inter_op']} inter-op (OMP_NUM_THREADS={th['OMP_NUM_THREADS'] or '<unset>'}), {dev}")
+    dev = (
+        "cpu"
+        if acc["type"] == "cpu"
+        else (
+            f"{acc['type']} {acc.get('model')} (driver {acc.get('driver')}, runtime {acc.get('runtime')})"
+            if acc["type"] == "cuda"
+            else f"npu {acc.get('model')} (torch-npu {acc.get('torch_npu')}, CANN {acc.get('cann')})"
+        )
+    )
+    return (
+        f"{fp['digest']}: torch {t['version']} (BLAS {t.get('blas', '?')}, {t.get('onednn', 'no oneDNN')}), "
+        f"CPU {c['model']} [{c['torch_capability']}], threads {th['intra_op']} intra-op / "
+        f"{th['inter_op']} inter-op (OMP_NUM_THREADS={th['OMP_NUM_THREADS'] or '<unset>'}), {dev}"
+    )

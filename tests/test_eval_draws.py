@@ -38,12 +38,18 @@ def _problem(b: int, seed: int = 0):
 def test_ransac_pose_of_a_sample_does_not_depend_on_its_batch(sampler, minimal_sets):
     P, xs, xg = _problem(5)
     seeds = torch.tensor([3, 1, 4, 1, 5]) * 1000 + torch.arange(5)
-    kw = dict(rounds=3, matches=40, hypotheses=7, sampler=sampler, minimal_sets=minimal_sets,
-              chunk_elems=600)  # several chunks that cut across samples
+    kw = dict(
+        rounds=3, matches=40, hypotheses=7, sampler=sampler, minimal_sets=minimal_sets, chunk_elems=600
+    )  # several chunks that cut across samples
     together, ok = ransac_pose(P, xs, xg, generator=sample_generators(seeds, "cpu"), **kw)
     for i in (0, 2, 4):
-        alone, ok1 = ransac_pose(P[i:i + 1], xs[i:i + 1], xg[i:i + 1],
-                                 generator=sample_generators(seeds[i:i + 1], "cpu"), **kw)
+        alone, ok1 = ransac_pose(
+            P[i : i + 1],
+            xs[i : i + 1],
+            xg[i : i + 1],
+            generator=sample_generators(seeds[i : i + 1], "cpu"),
+            **kw,
+        )
         assert torch.equal(alone.t[0], together.t[i]) and torch.equal(alone.R[0], together.R[i])
         assert bool(ok1[0]) == bool(ok[i])
     other, _ = ransac_pose(P, xs, xg, generator=sample_generators(seeds + 1, "cpu"), **kw)
@@ -59,11 +65,13 @@ def test_draw_rounds_redraw_keeps_per_sample_streams():
     P[0::2, 0], P[0::2, 1] = 1.0, 0.5  # samples 0, 2: the head holds the mass; 1, 3: a wide tail
     seeds = torch.arange(4) + 77
     kw = dict(num=20, rounds=2, sampler="head_tail", head_per_col=2, tail_draws=4)
-    _, resolved = head_tail_rounds(P.reshape(4, -1), column_head(P, 2), 20, 2, 4, sample_generators(seeds, "cpu"))
+    _, resolved = head_tail_rounds(
+        P.reshape(4, -1), column_head(P, 2), 20, 2, 4, sample_generators(seeds, "cpu")
+    )
     assert resolved.tolist() == [True, False, True, False]  # samples 1 and 3 are redrawn
     together = draw_rounds(P, generator=sample_generators(seeds, "cpu"), **kw)
     for i in range(4):
-        alone = draw_rounds(P[i:i + 1], generator=sample_generators(seeds[i:i + 1], "cpu"), **kw)
+        alone = draw_rounds(P[i : i + 1], generator=sample_generators(seeds[i : i + 1], "cpu"), **kw)
         assert torch.equal(alone[0], together[i])
 
 
@@ -71,8 +79,23 @@ def test_draw_rounds_redraw_keeps_per_sample_streams():
 @pytest.fixture(scope="module")
 def ckpt(tmp_path_factory, one_thread):
     run_dir = tmp_path_factory.mktemp("draws") / "run"
-    assert main(["train", "--config", "tiny", "--run-dir", str(run_dir), f"data.root={SYNTH}",
-                 "train.max_steps=2", "train.val_every=-1", "train.ckpt_every=0", "train.image_every=0"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--config",
+                "tiny",
+                "--run-dir",
+                str(run_dir),
+                f"data.root={SYNTH}",
+                "train.max_steps=2",
+                "train.val_every=-1",
+                "train.ckpt_every=0",
+                "train.image_every=0",
+            ]
+        )
+        == 0
+    )
     return run_dir / "checkpoints" / "step_00000002"
 
 
@@ -81,8 +104,24 @@ def _rows(out: Path) -> dict[str, list[str]]:
 
 
 def _eval(ckpt: Path, out: Path, batch: int, *extra: str) -> dict[str, list[str]]:
-    assert main(["eval", "--checkpoint", str(ckpt), "--split", "train", "--ransac", "both", "--out", str(out),
-                 f"eval.batch_size={batch}", *extra]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                "--checkpoint",
+                str(ckpt),
+                "--split",
+                "train",
+                "--ransac",
+                "both",
+                "--out",
+                str(out),
+                f"eval.batch_size={batch}",
+                *extra,
+            ]
+        )
+        == 0
+    )
     return _rows(out)
 
 
@@ -100,12 +139,37 @@ def test_rows_do_not_depend_on_batch_size_or_process_count(ckpt, tmp_path):
     assert ref["ransac"] != ref["no_ransac"]
     for b in (3, 16):
         assert _eval(ckpt, tmp_path / f"b{b}", b, "eval.sample_forward=true") == ref, b
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "ACCELERATE_USE_CPU": "1",
-           "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    env = {
+        **os.environ,
+        "OMP_NUM_THREADS": "1",
+        "ACCELERATE_USE_CPU": "1",
+        "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+    }
     out = tmp_path / "two"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
-           "--master_port", str(_free_port()), "-m", "geosem", "eval", "--checkpoint", str(ckpt), "--split", "train",
-           "--ransac", "both", "--out", str(out), "eval.batch_size=3", "eval.sample_forward=true"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node",
+        "2",
+        "--master_addr",
+        "127.0.0.1",
+        "--master_port",
+        str(_free_port()),
+        "-m",
+        "geosem",
+        "eval",
+        "--checkpoint",
+        str(ckpt),
+        "--split",
+        "train",
+        "--ransac",
+        "both",
+        "--out",
+        str(out),
+        "eval.batch_size=3",
+        "eval.sample_forward=true",
+    ]
     res = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     assert _rows(out) == ref
@@ -122,8 +186,10 @@ def test_batched_forward_moves_no_ransac_rows_by_rounding_only(ckpt, tmp_path):
 
     def read(out: Path) -> dict[str, list[float]]:
         with open(out / "no_ransac" / "predictions.csv", newline="") as f:
-            return {r["sample_id"]: [float(r[c]) for c in ("pred_east_m", "pred_north_m", "pred_yaw_deg")]
-                    for r in csv.DictReader(f)}
+            return {
+                r["sample_id"]: [float(r[c]) for c in ("pred_east_m", "pred_north_m", "pred_yaw_deg")]
+                for r in csv.DictReader(f)
+            }
 
     _eval(ckpt, tmp_path / "b1", 1)
     _eval(ckpt, tmp_path / "b16", 16)

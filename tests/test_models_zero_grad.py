@@ -30,19 +30,39 @@ from geosem.models.testing import random_batch, random_targets, tiny_overrides
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 GRD, SAT = (32, 64), (32, 32)
-DENSEFLOW = ["model.denseflow.widths=[8,8,16,16]", "model.denseflow.feat_dim=16", "model.denseflow.hidden_dim=16",
-             "model.denseflow.context_dim=8", "model.denseflow.corr_levels=2", "model.denseflow.corr_radius=2",
-             "model.denseflow.iters=2", "model.denseflow.refine_blocks=1", "model.denseflow.pose_start=0",
-             "model.grid.extent=4.0"]
-VARIANTS = ["synth_gs_fg2", "synth_fg2_base", "synth_fg2_dagger", "synth_geo_fg2", "synth_sem_fg2",
-            "synth_light_gs_fg2", "synth_light_fg2_dagger", "synth_viewbridge", "synth_gs_viewbridge",
-            "synth_denseflow", "synth_gs_denseflow"]
+DENSEFLOW = [
+    "model.denseflow.widths=[8,8,16,16]",
+    "model.denseflow.feat_dim=16",
+    "model.denseflow.hidden_dim=16",
+    "model.denseflow.context_dim=8",
+    "model.denseflow.corr_levels=2",
+    "model.denseflow.corr_radius=2",
+    "model.denseflow.iters=2",
+    "model.denseflow.refine_blocks=1",
+    "model.denseflow.pose_start=0",
+    "model.grid.extent=4.0",
+]
+VARIANTS = [
+    "synth_gs_fg2",
+    "synth_fg2_base",
+    "synth_fg2_dagger",
+    "synth_geo_fg2",
+    "synth_sem_fg2",
+    "synth_light_gs_fg2",
+    "synth_light_fg2_dagger",
+    "synth_viewbridge",
+    "synth_gs_viewbridge",
+    "synth_denseflow",
+    "synth_gs_denseflow",
+]
 SMALL, INVARIANT = 1e-5, 1e-5
 
 
 def _config(name: str):
     sizes = [o for o in tiny_overrides() if not o.startswith(("model.height_mode=", "model.projector="))]
-    return load_config(name, sizes + (DENSEFLOW if "denseflow" in name else []) + ["train.mixed_precision=no"])
+    return load_config(
+        name, sizes + (DENSEFLOW if "denseflow" in name else []) + ["train.mixed_precision=no"]
+    )
 
 
 def _batches(n: int = 3) -> list[dict]:
@@ -134,7 +154,11 @@ def _with_key_bias(block):
     def forward(x):
         b, n, d = x.shape
         bias = torch.cat([block.q_bias, block.k_bias, block.v_bias])
-        q, k, v = F.linear(block.norm1(x), block.qkv.weight, bias).view(b, n, 3, block.heads, -1).permute(2, 0, 3, 1, 4)
+        q, k, v = (
+            F.linear(block.norm1(x), block.qkv.weight, bias)
+            .view(b, n, 3, block.heads, -1)
+            .permute(2, 0, 3, 1, 4)
+        )
         x = x + block.attn_out(F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(b, n, d))
         return x + block.ffn(block.norm2(x))
 

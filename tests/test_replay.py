@@ -20,9 +20,26 @@ pytestmark = pytest.mark.slow
 def run(tmp_path_factory, one_thread):
     """4 steps of the tiny GS-FG^2, checkpoints at 2 and 4, a validation at 2 (as recorded runs have)."""
     run_dir = tmp_path_factory.mktemp("replay") / "run"
-    assert main(["train", "--config", "tiny", "--run-dir", str(run_dir), f"data.root={SYNTH}",
-                 "train.max_steps=4", "train.ckpt_every=2", "train.val_every=2", "train.log_every=1",
-                 "train.image_every=0", "run.deterministic=true", "run.threads=1"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--config",
+                "tiny",
+                "--run-dir",
+                str(run_dir),
+                f"data.root={SYNTH}",
+                "train.max_steps=4",
+                "train.ckpt_every=2",
+                "train.val_every=2",
+                "train.log_every=1",
+                "train.image_every=0",
+                "run.deterministic=true",
+                "run.threads=1",
+            ]
+        )
+        == 0
+    )
     return run_dir
 
 

@@ -234,7 +234,8 @@ class RefineNet(nn.Module):
             raise ValueError(f"model.denseflow.refine_blocks must be >= 0, got {blocks}")
         self.stem = None
         if blocks > 0:
-            self.stem = nn.Sequential(no_bias_conv(c_in, c_in, 7, padding=3), nn.InstanceNorm2d(c_in), nn.ReLU(),
+            self.stem = nn.Sequential(no_bias_conv(c_in, c_in, 7, padding=3), nn.InstanceNorm2d(c_in),
+                                      nn.ReLU(),
                                       *(ResidualBlock(c_in) for _ in range(blocks)))
         self.out = nn.Conv2d(c_in, c_out, 1)
 

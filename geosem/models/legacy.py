@@ -34,8 +34,14 @@ def upgrade_legacy_weights(model: nn.Module, weights: dict, where: str, log=None
         if gone and top not in modules:
             for k in gone:
                 out.pop(k)
-            log.info("%s: dropped %d tensor(s) of %s (%s), which this model does not build: %s", where,
-                     len(gone), top, why, ", ".join(gone))
+            log.info(
+                "%s: dropped %d tensor(s) of %s (%s), which this model does not build: %s",
+                where,
+                len(gone),
+                top,
+                why,
+                ", ".join(gone),
+            )
     for key in list(out):
         prefix, _, leaf = key.rpartition(".")
         module = modules.get(prefix)
@@ -45,12 +51,23 @@ def upgrade_legacy_weights(model: nn.Module, weights: dict, where: str, log=None
                 bp = prefix.rpartition(".")[0]
                 q, k, v = out.pop(key).chunk(3)
                 out[f"{bp}.q_bias"], out[f"{bp}.v_bias"] = q.clone(), v.clone()
-                log.info("%s: %s is the old fused q/k/v bias: loaded its query and value thirds as "
-                         "%s.q_bias / %s.v_bias and dropped its key third (max |b_k| %.3g; a softmax "
-                         "ignores a bias added to every key's score, so it never changed an output)",
-                         where, key, bp, bp, float(k.abs().max()) if k.numel() else 0.0)
+                log.info(
+                    "%s: %s is the old fused q/k/v bias: loaded its query and value thirds as "
+                    "%s.q_bias / %s.v_bias and dropped its key third (max |b_k| %.3g; a softmax "
+                    "ignores a bias added to every key's score, so it never changed an output)",
+                    where,
+                    key,
+                    bp,
+                    bp,
+                    float(k.abs().max()) if k.numel() else 0.0,
+                )
         elif leaf == "bias" and getattr(module, "cancelled_bias", None) and module.bias is None:
             b = out.pop(key)
-            log.info("%s: dropped %s (max |b| %.3g): %s, so it never changed an output", where, key,
-                     float(b.abs().max()) if b.numel() else 0.0, module.cancelled_bias)
+            log.info(
+                "%s: dropped %s (max |b| %.3g): %s, so it never changed an output",
+                where,
+                key,
+                float(b.abs().max()) if b.numel() else 0.0,
+                module.cancelled_bias,
+            )
     return out

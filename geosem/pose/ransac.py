@@ -28,7 +28,6 @@ from geosem.geometry import SE2
 from geosem.pose.procrustes import procrustes_rt
 from geosem.pose.sampling import draw_rounds
 
-
 _RAW = 2**62  # raw integers of the minimal-set draws: uniform in [0, 2^62), reduced by a modulo
 
 

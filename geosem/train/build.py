@@ -37,7 +37,7 @@ def apply_threads(cfg, log: logging.Logger | None = None) -> None:
         raise ValueError(f"run.threads={n}: expected 0 (torch's default) or a positive thread count")
     if n and torch.get_num_threads() != n:
         torch.set_num_threads(n)
-        (log or logging.getLogger("geosem.train")).info("run.threads=%d: torch intra-op threads set to %d", n, n)
+        (log or logging.getLogger("geosem.train")).info("run.threads=%d: torch intra-op threads set", n)
 
 
 def make_accelerator(dev, **kwargs):

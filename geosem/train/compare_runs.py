@@ -33,7 +33,8 @@ HELP = "compare two runs: weight differences per tensor group, loss curves, eval
 
 def add_arguments(p) -> None:
     p.add_argument("run_a", help="run directory or checkpoint directory")
-    p.add_argument("run_b", help="run directory or checkpoint directory (the reference: differences are A - B)")
+    p.add_argument("run_b",
+                   help="run directory or checkpoint directory (the reference: differences are A - B)")
     p.add_argument("--step", type=int, default=None, help="checkpoint step of both runs (default: latest)")
     p.add_argument("--split", default="test", help="evaluation split to compare (default test)")
     p.add_argument("--evaluate", action="store_true",
@@ -229,7 +230,8 @@ def metric_lines(rep: dict) -> list[str]:
     evaluation folder (never a ``None``)."""
     da, db = rep["eval_dirs"]
     if da is None or db is None:
-        lacking = " and ".join(f"{side} ({rep[side.lower()]})" for side, d in (("A", da), ("B", db)) if d is None)
+        lacking = " and ".join(f"{side} ({rep[side.lower()]})"
+                               for side, d in (("A", da), ("B", db)) if d is None)
         return [f"metrics ({rep['split']}): no evaluation folder for {lacking}; run `geosem eval` on the "
                 f"checkpoint, or pass --evaluate"]
     lines = [f"metrics ({rep['split']}): A = {da}, B = {db}"]
@@ -243,8 +245,10 @@ def metric_lines(rep: dict) -> list[str]:
             ci, excl, n = "", "", ""
             if k in iv:
                 lo, hi = iv[k]["ci95"]
-                ci, excl, n = f"[{lo:+.4g}, {hi:+.4g}]", "yes" if iv[k]["excludes_zero"] else "no", iv[k]["n_samples"]
-            lines.append(f"| {k} | {d['a']:.4g} | {d['b']:.4g} | {d['a_minus_b']:+.4g} | {ci} | {excl} | {n} |")
+                excl = "yes" if iv[k]["excludes_zero"] else "no"
+                ci, n = f"[{lo:+.4g}, {hi:+.4g}]", iv[k]["n_samples"]
+            lines.append(f"| {k} | {d['a']:.4g} | {d['b']:.4g} | {d['a_minus_b']:+.4g} | {ci} | {excl} "
+                         f"| {n} |")
     return lines
 
 

@@ -51,6 +51,6 @@ class EvalConfig:
     ransac_minimal_sets: str = "weighted"  # weighted (FG^2: by P) | uniform (non-FG^2)
     ransac_refine: str = "inliers"  # inliers (FG^2: unit weights) | p_weighted (non-FG^2)
     batch_size: int = 8  # evaluation batch per process
-    sample_forward: bool = False  # forward each sample alone: rows bit-identical at any batch size / process count
+    sample_forward: bool = False  # one sample per forward: rows bit-identical at any batch / process count
     max_samples: int = 0  # > 0: a fixed subset of N samples (seeded by eval.seed, the same for every run)
-    seed: int = 0  # seed of the correspondence sampling / RANSAC generator
+    seed: int = 0  # seed of the per-sample solver draws: (eval.seed, dataset index, mode)

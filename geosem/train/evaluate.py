@@ -147,8 +147,8 @@ def predict_split_modes(model, loader, accelerator, modes: tuple[bool, ...], see
 
 def mode_rows(model, seed: int, modes: tuple[str, ...], device, on_batch=None):
     """``per_batch`` of :func:`map_split` for solver modes by name (:data:`MODES`; ``_key`` = mode),
-    with per-sample draws like :func:`pose_rows`; ``on_batch(batch, pred, poses)`` (``poses``: mode -> ``(SE2, ok)``)
-    sees every batch of this process (for figures)."""
+    with per-sample draws like :func:`pose_rows`; ``on_batch(batch, pred, poses)`` (``poses``: mode
+    -> ``(SE2, ok)``) sees every batch of this process (for figures)."""
     unknown = [m for m in modes if m not in MODES]
     if unknown or not modes:
         raise ValueError(f"solver modes {list(modes)}: expected a non-empty subset of {', '.join(MODES)}")
@@ -363,7 +363,8 @@ def run_evaluation(ckpt: str | Path, split: str = "test", modes: tuple[str, ...]
     collector = VizCollector(viz, cfg) if viz > 0 else None
     log.info("evaluating %s on %s (%d samples; %s) -> %s", ckpt, name, len(dataset), ", ".join(modes), out)
     rows_by_mode = predict_modes(model, loader, acc, modes, cfg.eval.seed, progress=progress,
-                                 on_batch=collector, desc=f"eval {name}", sample_forward=cfg.eval.sample_forward)
+                                 on_batch=collector, desc=f"eval {name}",
+                                 sample_forward=cfg.eval.sample_forward)
     results: dict[str, dict] = {}
     for mode, rows in rows_by_mode.items():
         if len(rows) != len(dataset):
@@ -380,7 +381,8 @@ def run_evaluation(ckpt: str | Path, split: str = "test", modes: tuple[str, ...]
 
         meta = {"checkpoint": str(ckpt), "split": name, "split_arg": split, "dataset": cfg.data.dataset,
                 "device": str(acc.device), "batch_size": int(cfg.eval.batch_size),
-                "processes": int(acc.num_processes), "sample_forward": bool(cfg.eval.sample_forward), "fingerprint": machine_fingerprint(str(acc.device))}
+                "processes": int(acc.num_processes), "sample_forward": bool(cfg.eval.sample_forward),
+                "fingerprint": machine_fingerprint(str(acc.device))}
         (out / "metrics.json").write_text(strict_json({**results, "meta": meta}))
         md = markdown_table({f"{checkpoint_label(ckpt)} {name} ({m})": v for m, v in results.items()})
         (out / "metrics.md").write_text(md + figure_links(out, figures))

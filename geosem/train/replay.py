@@ -40,16 +40,34 @@ EXIT = {"identical": 0, "within tolerance": 1, "different": 3}
 
 def add_arguments(p) -> None:
     p.add_argument("run", help="run directory (config.yaml, checkpoints/, tb/) of a finished or running run")
-    p.add_argument("--steps", type=int, default=None,
-                   help="replay up to this recorded checkpoint step (default: the first one after the start)")
-    p.add_argument("--from", dest="start", type=int, default=None, metavar="STEP",
-                   help="start from the recorded checkpoint at STEP instead of step 0")
-    p.add_argument("--tol", type=float, default=1e-5,
-                   help="tolerance: largest absolute weight difference and relative loss difference (1e-5)")
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="replay up to this recorded checkpoint step (default: the first one after the start)",
+    )
+    p.add_argument(
+        "--from",
+        dest="start",
+        type=int,
+        default=None,
+        metavar="STEP",
+        help="start from the recorded checkpoint at STEP instead of step 0",
+    )
+    p.add_argument(
+        "--tol",
+        type=float,
+        default=1e-5,
+        help="tolerance: largest absolute weight difference and relative loss difference (1e-5)",
+    )
     p.add_argument("--out", default=None, help="scratch folder, kept (default: a temporary folder, removed)")
     p.add_argument("--json", default=None, help="also write the report as JSON here")
-    p.add_argument("overrides", nargs="*", metavar="key=value",
-                   help="replay under other settings: config keys, and replay.processes=K")
+    p.add_argument(
+        "overrides",
+        nargs="*",
+        metavar="key=value",
+        help="replay under other settings: config keys, and replay.processes=K",
+    )
 
 
 class ReplayError(ValueError):
@@ -60,8 +78,11 @@ class ReplayError(ValueError):
 def recorded_steps(run: Path) -> list[int]:
     from geosem.train.checkpoint import STEP_RE, list_checkpoints
 
-    return [int(STEP_RE.match(p.name).group(1)) for p in list_checkpoints(run / "checkpoints")
-            if (p / "model.safetensors").is_file()]
+    return [
+        int(STEP_RE.match(p.name).group(1))
+        for p in list_checkpoints(run / "checkpoints")
+        if (p / "model.safetensors").is_file()
+    ]
 
 
 def plan(run: Path, steps: int | None, start: int | None) -> tuple[int, int]:
@@ -77,8 +98,10 @@ def plan(run: Path, steps: int | None, start: int | None) -> tuple[int, int]:
     after = [s for s in have if s > start]
     end = steps if steps is not None else (after[0] if after else None)
     if end is None or end not in have or end <= start:
-        raise ReplayError(f"--steps {steps}: {run} has no recorded checkpoint after step {start} at that step; "
-                          f"recorded: {have}")
+        raise ReplayError(
+            f"--steps {steps}: {run} has no recorded checkpoint after step {start} at that step; "
+            f"recorded: {have}"
+        )
     return start, end
 
 
@@ -151,13 +174,33 @@ def seed_checkpoint(run: Path, scratch: Path, start: int, config_text: str) -> P
 
 
 def replay_command(config: Path, run_dir: Path, end: int, processes: int, resume: Path | None) -> list[str]:
-    train = ["-m", "geosem", "train", "--config", str(config), "--run-dir", str(run_dir), "--stop-at-step", str(end)]
+    train = [
+        "-m",
+        "geosem",
+        "train",
+        "--config",
+        str(config),
+        "--run-dir",
+        str(run_dir),
+        "--stop-at-step",
+        str(end),
+    ]
     if resume is not None:
         train += ["--resume", str(resume)]
     if processes == 1:
         return [sys.executable, *train]
-    return [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(processes),
-            "--master_addr", "127.0.0.1", "--master_port", str(_free_port()), *train]
+    return [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node",
+        str(processes),
+        "--master_addr",
+        "127.0.0.1",
+        "--master_port",
+        str(_free_port()),
+        *train,
+    ]
 
 
 def run_replay(cmd: list[str], device: str, log_path: Path) -> None:
@@ -182,9 +225,14 @@ def weight_report(a: dict, b: dict, tol: float) -> dict:
         diffs[k] = 0.0 if a[k].equal(b[k]) else float((a[k].double() - b[k].double()).abs().max())
     worst = max(diffs, key=diffs.get) if diffs else ""
     beyond = sorted((k for k, d in diffs.items() if d > tol), key=lambda k: -diffs[k])
-    return {"tensors": len(diffs), "identical": all(d == 0 for d in diffs.values()),
-            "n_differ": sum(d > 0 for d in diffs.values()), "max_abs": diffs.get(worst, 0.0), "worst": worst,
-            "beyond": [{"tensor": k, "max_abs": diffs[k]} for k in beyond]}
+    return {
+        "tensors": len(diffs),
+        "identical": all(d == 0 for d in diffs.values()),
+        "n_differ": sum(d > 0 for d in diffs.values()),
+        "max_abs": diffs.get(worst, 0.0),
+        "worst": worst,
+        "beyond": [{"tensor": k, "max_abs": diffs[k]} for k in beyond],
+    }
 
 
 def loss_report(rec: dict, rep: dict, start: int, end: int, tol: float) -> dict:
@@ -203,8 +251,13 @@ def loss_report(rec: dict, rep: dict, start: int, end: int, tol: float) -> dict:
                 first = {"step": s, "tag": tag, "recorded": a, "replayed": b, "rel": rel}
             if rel > tol and (first_tol is None or s < first_tol["step"]):
                 first_tol = {"step": s, "tag": tag, "recorded": a, "replayed": b, "rel": rel}
-    return {"steps": steps, "identical": first is None, "first_difference": first,
-            "first_beyond_tol": first_tol, "max_rel": worst}
+    return {
+        "steps": steps,
+        "identical": first is None,
+        "first_difference": first,
+        "first_beyond_tol": first_tol,
+        "max_rel": worst,
+    }
 
 
 def rng_report(rec: dict | None, rep: dict | None) -> dict:
@@ -216,7 +269,8 @@ def rng_report(rec: dict | None, rep: dict | None) -> dict:
     for k in sorted(set(rec) | set(rep)):
         a, b = rec.get(k), rep.get(k)
         same = (torch.is_tensor(a) and torch.is_tensor(b) and a.shape == b.shape and a.equal(b)) or (
-            not torch.is_tensor(a) and a == b)
+            not torch.is_tensor(a) and a == b
+        )
         if not same:
             differ.append(k.split(".")[0])
     differ = sorted(set(differ))
@@ -237,8 +291,12 @@ def fingerprint_report(run: Path, replayed: Path) -> dict:
 
     rec, here = _recorded_fingerprint(run), _recorded_fingerprint(replayed)
     if rec is None or here is None:
-        return {"recorded": None if rec is None else rec.get("digest"),
-                "here": None if here is None else here.get("digest"), "equal": None, "differences": []}
+        return {
+            "recorded": None if rec is None else rec.get("digest"),
+            "here": None if here is None else here.get("digest"),
+            "equal": None,
+            "differences": [],
+        }
     diff = fingerprint_differences(rec, here)
     return {"recorded": rec.get("digest"), "here": here.get("digest"), "equal": not diff, "differences": diff}
 
@@ -251,8 +309,14 @@ def verdict(w: dict, loss: dict, rng: dict, tol: float) -> str:
     return "different"
 
 
-def replay(run: Path, steps: int | None = None, start: int | None = None, overrides: list[str] | None = None,
-           tol: float = 1e-5, out: Path | None = None) -> dict:
+def replay(
+    run: Path,
+    steps: int | None = None,
+    start: int | None = None,
+    overrides: list[str] | None = None,
+    tol: float = 1e-5,
+    out: Path | None = None,
+) -> dict:
     from geosem.config import load_config
     from geosem.train.checkpoint import _read_state, read_tensors, step_dir
     from geosem.train.compare_runs import loss_curves
@@ -274,8 +338,9 @@ def replay(run: Path, steps: int | None = None, start: int | None = None, overri
         rec_ck, rep_ck = step_dir(run / "checkpoints", end), step_dir(scratch / "run" / "checkpoints", end)
         if not (rep_ck / "model.safetensors").is_file():
             raise ReplayError(f"the replay wrote no checkpoint at step {end} ({scratch / 'replay.log'})")
-        w = weight_report(read_tensors(rec_ck / "model.safetensors"), read_tensors(rep_ck / "model.safetensors"),
-                          tol)
+        w = weight_report(
+            read_tensors(rec_ck / "model.safetensors"), read_tensors(rep_ck / "model.safetensors"), tol
+        )
         loss = loss_report(loss_curves(run), loss_curves(scratch / "run"), start, end, tol)
 
         def rng(folder):
@@ -286,9 +351,18 @@ def replay(run: Path, steps: int | None = None, start: int | None = None, overri
         pos = [json.loads((c / "trainer.json").read_text()) for c in (rec_ck, rep_ck)]
         position = {k: [p.get(k) for p in pos] for k in ("global_step", "epoch", "step_in_epoch")}
         rep = {
-            "run": str(run), "start": start, "end": end, "overrides": list(overrides or []), "changed": changed,
-            "processes": processes, "tol": tol, "scratch": str(scratch) if out else None,
-            "weights": w, "loss": loss, "rng": r, "position": position,
+            "run": str(run),
+            "start": start,
+            "end": end,
+            "overrides": list(overrides or []),
+            "changed": changed,
+            "processes": processes,
+            "tol": tol,
+            "scratch": str(scratch) if out else None,
+            "weights": w,
+            "loss": loss,
+            "rng": r,
+            "position": position,
             "fingerprint": fingerprint_report(run, scratch / "run"),
         }
         rep["verdict"] = verdict(w, loss, r, tol)
@@ -301,47 +375,67 @@ def replay(run: Path, steps: int | None = None, start: int | None = None, overri
 def format_report(rep: dict) -> str:
     w, loss, r, fp = rep["weights"], rep["loss"], rep["rng"], rep["fingerprint"]
     origin = "from scratch" if not rep["start"] else f"from its checkpoint at step {rep['start']}"
-    lines = [f"replay of {rep['run']}: steps {rep['start']} -> {rep['end']} ({origin}), "
-             f"{rep['processes']} process(es)"]
-    lines.append("replayed under: " + ("; ".join(rep["changed"]) if rep["changed"] else "the recorded config")
-                 + ("" if rep["processes"] == 1 else f"; replay.processes={rep['processes']}"))
+    lines = [
+        f"replay of {rep['run']}: steps {rep['start']} -> {rep['end']} ({origin}), "
+        f"{rep['processes']} process(es)"
+    ]
+    lines.append(
+        "replayed under: "
+        + ("; ".join(rep["changed"]) if rep["changed"] else "the recorded config")
+        + ("" if rep["processes"] == 1 else f"; replay.processes={rep['processes']}")
+    )
     if fp["equal"] is None:
-        lines.append(f"machine fingerprint: recorded {fp['recorded'] or 'not recorded (env.json)'}, "
-                     f"here {fp['here']}")
+        lines.append(
+            f"machine fingerprint: recorded {fp['recorded'] or 'not recorded (env.json)'}, here {fp['here']}"
+        )
     elif fp["equal"]:
         lines.append(f"machine fingerprint: equal ({fp['here']})")
     else:
-        lines.append(f"machine fingerprint: recorded {fp['recorded']}, here {fp['here']}; differs in "
-                     + "; ".join(fp["differences"][:6]))
+        lines.append(
+            f"machine fingerprint: recorded {fp['recorded']}, here {fp['here']}; differs in "
+            + "; ".join(fp["differences"][:6])
+        )
     if w["identical"]:
         lines.append(f"weights: identical ({w['tensors']} tensors bit for bit)")
     else:
-        lines.append(f"weights: {w['n_differ']} of {w['tensors']} tensors differ; largest |recorded - replayed| "
-                     f"{w['max_abs']:.3e} at {w['worst']}")
+        lines.append(
+            f"weights: {w['n_differ']} of {w['tensors']} tensors differ; largest |recorded - replayed| "
+            f"{w['max_abs']:.3e} at {w['worst']}"
+        )
         if w["beyond"]:
-            lines.append(f"  beyond the tolerance {rep['tol']:g}: " + ", ".join(
-                f"{b['tensor']} ({b['max_abs']:.3e})" for b in w["beyond"][:10])
-                + (f", ... ({len(w['beyond'])} in all)" if len(w["beyond"]) > 10 else ""))
+            lines.append(
+                f"  beyond the tolerance {rep['tol']:g}: "
+                + ", ".join(f"{b['tensor']} ({b['max_abs']:.3e})" for b in w["beyond"][:10])
+                + (f", ... ({len(w['beyond'])} in all)" if len(w["beyond"]) > 10 else "")
+            )
     if not loss["steps"]:
         lines.append("loss curve: no logged step in common (TensorBoard train/loss/*)")
     elif loss["identical"]:
         lines.append(f"loss curve: identical at {loss['steps']} logged step(s)")
     else:
         f = loss["first_difference"]
-        lines.append(f"loss curve: first differs at step {f['step']} ({f['tag']}: recorded {f['recorded']:.7g}, "
-                     f"replayed {f['replayed']:.7g}, relative {f['rel']:.2e}); largest relative difference "
-                     f"{loss['max_rel']:.2e}")
+        lines.append(
+            f"loss curve: first differs at step {f['step']} ({f['tag']}: recorded {f['recorded']:.7g}, "
+            f"replayed {f['replayed']:.7g}, relative {f['rel']:.2e}); largest relative difference "
+            f"{loss['max_rel']:.2e}"
+        )
         if loss["first_beyond_tol"] is not None:
             g = loss["first_beyond_tol"]
-            lines.append(f"  first beyond the tolerance at step {g['step']} ({g['tag']}, relative {g['rel']:.2e})")
+            lines.append(
+                f"  first beyond the tolerance at step {g['step']} ({g['tag']}, relative {g['rel']:.2e})"
+            )
     if not r["compared"]:
         lines.append("RNG state: not compared (a checkpoint without rng_rank0.*)")
     else:
-        lines.append("RNG state: identical" if r["identical"] else f"RNG state: differs ({', '.join(r['differ'])})")
+        lines.append(
+            "RNG state: identical" if r["identical"] else f"RNG state: differs ({', '.join(r['differ'])})"
+        )
     p = rep["position"]
     if p["epoch"][0] != p["epoch"][1] or p["step_in_epoch"][0] != p["step_in_epoch"][1]:
-        lines.append(f"data position differs: recorded epoch {p['epoch'][0]} step {p['step_in_epoch'][0]}, "
-                     f"replayed epoch {p['epoch'][1]} step {p['step_in_epoch'][1]}")
+        lines.append(
+            f"data position differs: recorded epoch {p['epoch'][0]} step {p['step_in_epoch'][0]}, "
+            f"replayed epoch {p['epoch'][1]} step {p['step_in_epoch'][1]}"
+        )
     lines.append(f"verdict: {rep['verdict'].upper()}")
     if rep["scratch"]:
         lines.append(f"scratch run: {rep['scratch']}/run (log: {rep['scratch']}/replay.log)")
@@ -350,8 +444,14 @@ def format_report(rep: dict) -> str:
 
 def run(args) -> int:
     try:
-        rep = replay(Path(args.run), args.steps, args.start, args.overrides, args.tol,
-                     Path(args.out) if args.out else None)
+        rep = replay(
+            Path(args.run),
+            args.steps,
+            args.start,
+            args.overrides,
+            args.tol,
+            Path(args.out) if args.out else None,
+        )
     except (ReplayError, FileNotFoundError) as e:
         print(f"geosem replay: error: {e}", file=sys.stderr)
         return 2

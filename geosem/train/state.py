@@ -8,11 +8,12 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-# keys that may change between a run and its resume: they do not change what is computed
+# keys that may change between a run and its resume: they do not change what is computed, or
+# (run.threads, eval.batch_size) only its float rounding, as resuming on another machine would
 RESUME_MAY_CHANGE = (
     "run.name", "run.out_dir", "train.log_every", "train.image_every", "train.ckpt_every",
     "train.keep_last", "train.progress", "train.max_bad_steps", "data.num_workers", "eval.batch_size",
-    "train.val_images",
+    "train.val_images", "run.threads",
 )
 
 
