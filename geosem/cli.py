@@ -84,7 +84,10 @@ def main(argv: list[str] | None = None) -> int:
     if not args.command:
         parser.print_help()
         return 2
-    if extra:  # reported by the subcommand's parser, with the subcommand's usage
+    if extra and isinstance(getattr(args, "overrides", None), list) and all(
+            "=" in e and not e.startswith("-") for e in extra):
+        args.overrides += extra  # key=value after an option (``geosem replay RUN --steps 6 k=v``)
+    elif extra:  # reported by the subcommand's parser, with the subcommand's usage
         parsers[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
     try:
         return int(modules[args.command].run(args) or 0)
