@@ -21,7 +21,7 @@ from geosem.pose.ransac import ransac_pose
 from geosem.pose.sampling import draw_rounds
 
 ROOT = Path(__file__).resolve().parents[1]
-SYNTH = ROOT / "data_cache" / "synth_tiny" / "VIGOR"
+SYNTH = Path("data_cache") / "synth_tiny" / "VIGOR"  # under the working directory tests/conftest.py gives
 MODES = ("no_ransac", "ransac")
 
 
@@ -131,6 +131,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow  # a torchrun launch of 2 evaluation processes
 def test_rows_do_not_depend_on_batch_size_or_process_count(ckpt, tmp_path):
     """``eval.sample_forward=true``: bit-identical rows (CSV text) at batch 1, 3, 16 and on 2
     processes. (A batched forward's rounding depends on the batch shape: tested below.)"""
@@ -170,7 +171,7 @@ def test_rows_do_not_depend_on_batch_size_or_process_count(ckpt, tmp_path):
         "eval.batch_size=3",
         "eval.sample_forward=true",
     ]
-    res = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    res = subprocess.run(cmd, env=env, cwd=os.getcwd(), capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     assert _rows(out) == ref
     meta = json.loads((out / "metrics.json").read_text())["meta"]

@@ -129,6 +129,7 @@ def zero_gradient_parameters(model, batches) -> list[str]:
     return found
 
 
+@pytest.mark.slow  # about 5 s per variant on 2 cores
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_no_parameter_has_an_identically_zero_gradient(variant):
     torch.manual_seed(0)

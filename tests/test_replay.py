@@ -11,7 +11,7 @@ import pytest
 from geosem.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
-SYNTH = ROOT / "data_cache" / "synth_tiny" / "VIGOR"
+SYNTH = Path("data_cache") / "synth_tiny" / "VIGOR"  # under the working directory tests/conftest.py gives
 
 pytestmark = pytest.mark.slow
 
