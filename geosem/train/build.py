@@ -22,8 +22,10 @@ def bind_run_device(cfg, log: logging.Logger | None = None):
     """
     from devices import bind_device, describe_choice
 
+    log = log or logging.getLogger("geosem.train")
+    apply_threads(cfg, log)
     dev = bind_device(str(cfg.run.device))
-    (log or logging.getLogger("geosem.train")).info("%s", describe_choice(dev))
+    log.info("%s", describe_choice(dev))
     return dev
 
 
@@ -39,6 +41,17 @@ def start_processes(cfg, log: logging.Logger | None = None, quiet: bool = False)
         set_deterministic(True)
     dev = bind_device(str(cfg.run.device)) if quiet else bind_run_device(cfg, log)
     return dev, PartialState(cpu=accelerate_cpu_flag(dev)).num_processes
+
+
+def apply_threads(cfg, log: logging.Logger | None = None) -> None:
+    """``run.threads > 0``: set torch's intra-op CPU threads (the thread count changes the float
+    reduction order, so it is part of the machine fingerprint, devices/fingerprint.py)."""
+    n = int(cfg.run.threads)
+    if n < 0:
+        raise ValueError(f"run.threads={n}: expected 0 (torch's default) or a positive thread count")
+    if n and torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+        (log or logging.getLogger("geosem.train")).info("run.threads=%d: torch intra-op threads set", n)
 
 
 def make_accelerator(dev, **kwargs):
@@ -124,6 +137,17 @@ def draw_seeds(seed: int, step: int, index: torch.Tensor) -> torch.Tensor:
     return torch.tensor([mix_seed(seed, step, i) for i in index.reshape(-1).tolist()], dtype=torch.int64)
 
 
+EVAL_DRAW_KEYS = {"no_ransac": 0x5A11, "ransac": 0x2A5C}  # solver mode -> its part of the eval draw seed
+
+
+def eval_draw_seeds(seed: int, index: torch.Tensor, mode: str) -> torch.Tensor:
+    """``[B]`` int64 seeds of the pose solver's per-sample draws in evaluation and validation:
+    ``mix_seed(eval.seed, dataset index, solver mode)``, so a sample's pose depends neither on its
+    batch (size, neighbours, position) nor on the process that solves it."""
+    key = EVAL_DRAW_KEYS[mode]
+    return torch.tensor([mix_seed(seed, i, key) for i in index.reshape(-1).tolist()], dtype=torch.int64)
+
+
 def worker_init(worker_id: int) -> None:
     """DataLoader workers ignore SIGINT / SIGTERM / SIGHUP (the main process saves and stops them)."""
     import signal
@@ -172,7 +196,7 @@ def seed_train_loader(loader: torch.utils.data.DataLoader, seed: int, rank: int,
 
 def eval_loader(cfg, dataset, processes: int, rank: int, batch_size: int) -> torch.utils.data.DataLoader:
     sampler = EvalSampler(len(dataset), processes, rank)
-    indexed = Indexed(dataset)
+    indexed = Indexed(dataset, mix_seed(cfg.eval.seed, 0xE7A1))
     workers = int(cfg.data.num_workers)
     generator = torch.Generator()  # iter() draws from it, not from torch's global generator
     generator.manual_seed(mix_seed(cfg.eval.seed, rank))
@@ -182,16 +206,26 @@ def eval_loader(cfg, dataset, processes: int, rank: int, batch_size: int) -> tor
 
 
 class Indexed(torch.utils.data.Dataset):
-    """Adds ``_index`` (the dataset index) to every sample, for the de-duplicating gather."""
+    """Adds ``_index`` (the dataset index) to every sample, for the de-duplicating gather.
 
-    def __init__(self, dataset):
-        self.dataset = dataset
+    With ``seed``, sample ``i`` is loaded under torch's RNG seeded with ``(seed, i)`` (the caller's
+    RNG state restored): a split whose samples draw an augmentation (the training split's random
+    yaw roll, when evaluated) then gives the same sample in every evaluation, at any batch size
+    and on any process (val / test samples carry fixed per-sample rolls in any case)."""
+
+    def __init__(self, dataset, seed: int | None = None):
+        self.dataset, self.seed = dataset, seed
 
     def __len__(self) -> int:
         return len(self.dataset)
 
     def __getitem__(self, i: int) -> dict:
-        item = dict(self.dataset[i])
+        if self.seed is None:
+            item = dict(self.dataset[i])
+        else:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(mix_seed(self.seed, i))
+                item = dict(self.dataset[i])
         item["_index"] = torch.tensor(i)
         return item
 

@@ -303,7 +303,7 @@ def _choose_checkpoint(cfg, run_dir: Path, resume, extend: bool, lock):
 def _start(cfg, run_dir: Path, resume, stop_at_step: int, extend: bool, lock):
     from devices import dist_env
     from geosem.config import save_resolved
-    from geosem.train.build import start_processes
+    from geosem.train.build import apply_threads, start_processes
     from geosem.train.loop import Trainer
     from geosem.train.ranks import check_shared_dir, on_main
     from geosem.train.runlock import describe
@@ -317,6 +317,7 @@ def _start(cfg, run_dir: Path, resume, stop_at_step: int, extend: bool, lock):
     if not is_main:
         check_writable(run_dir)
     check_shared_dir(run_dir)
+    apply_threads(cfg)  # before env.json: its machine fingerprint records the threads
     if is_main:
         save_resolved(cfg, run_dir)
         write_environment(run_dir, str(cfg.run.device))

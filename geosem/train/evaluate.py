@@ -21,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from geosem.train.build import mix_seed
+from geosem.train.build import eval_draw_seeds
 
 
 def to_device(batch: dict, device: torch.device) -> dict:
@@ -61,13 +61,27 @@ def _progress(loader, enabled: bool, desc: str, total: int):
     return tqdm(loader, desc=desc, total=total, unit="batch", leave=False, dynamic_ncols=True, disable=None)
 
 
+def sample_slices(batch: dict):
+    """The one-sample batches of ``batch`` (tensors and lists sliced ``[i:i + 1]``)."""
+    n = len(batch["_index"])
+    for i in range(n):
+        yield {k: v[i:i + 1] if torch.is_tensor(v) or isinstance(v, (list, tuple)) else v
+               for k, v in batch.items()}
+
+
 @torch.no_grad()
 def map_split(model, loader, accelerator, per_batch, max_batches: int = 0, progress: bool = False,
-              desc: str = "eval") -> list[dict]:
+              desc: str = "eval", sample_forward: bool = False) -> list[dict]:
     """One forward per batch; ``per_batch(pred, batch) -> rows`` (inside the FP32 region) on every
     process; the rows of all processes, de-duplicated on ``(row.get('_key'), row['_index'])`` and
     sorted by dataset index. The one evaluation loop: poses and diagnostics both go through it.
-    ``progress``: a bar over the batches on the main process when stderr is a TTY."""
+    ``progress``: a bar over the batches on the main process when stderr is a TTY.
+
+    ``sample_forward`` (``eval.sample_forward``): the forward and ``per_batch`` run on each sample
+    of the batch alone. The solver's draws are per sample in any case, but a batched forward's
+    float rounding depends on the batch shape (GEMM / convolution kernels are chosen by shape);
+    one sample at a time, a sample's row is bit-identical at any ``eval.batch_size`` and on any
+    number of processes (docs/training.md, "Reproducibility contract"), at the cost of batching."""
     from accelerate.utils import gather_object
 
     from devices import fp32_region
@@ -82,9 +96,10 @@ def map_split(model, loader, accelerator, per_batch, max_batches: int = 0, progr
         if max_batches and b >= max_batches:
             break
         batch = to_device(batch, device)
-        pred = model(batch)
-        with fp32_region(pred, device=device) as pred:
-            local += per_batch(pred, batch)
+        for part in (sample_slices(batch) if sample_forward else (batch,)):
+            pred = model(part)
+            with fp32_region(pred, device=device) as pred:
+                local += per_batch(pred, part)
     if batches is not loader:
         batches.close()
     model.train(was_training)
@@ -93,17 +108,24 @@ def map_split(model, loader, accelerator, per_batch, max_batches: int = 0, progr
     return [unique[k] for k in sorted(unique, key=lambda k: (str(k[0]), k[1]))]
 
 
-def pose_rows(model, seed: int, modes: tuple[bool, ...], device):
-    """``per_batch`` of :func:`map_split` solving the pose once per RANSAC mode (``_key`` = mode).
+def solver_generators(seed: int, batch: dict, mode: str, device) -> list[torch.Generator]:
+    """One generator per sample of ``batch`` for solver ``mode``, seeded with ``(seed, dataset
+    index, mode)`` (:func:`geosem.train.build.eval_draw_seeds`): a sample's pose is the same at
+    any ``eval.batch_size``, on any number of processes, and whether the mode runs alone or next
+    to the other (the same mechanism as the training loss's per-sample draws)."""
+    from geosem.losses.reduce import sample_generators
 
-    Each mode's generator is seeded from ``(seed, first index of the batch)``, so a mode gives the
-    same rows whether it runs alone or next to the other."""
+    return sample_generators(eval_draw_seeds(seed, batch["_index"], mode), device)
+
+
+def pose_rows(model, seed: int, modes: tuple[bool, ...], device):
+    """``per_batch`` of :func:`map_split` solving the pose once per RANSAC mode (``_key`` = mode),
+    with per-sample draws (:func:`solver_generators`)."""
 
     def per_batch(pred, batch) -> list[dict]:
         out = []
         for ransac in modes:
-            generator = torch.Generator(device=device)
-            generator.manual_seed(mix_seed(seed, int(batch["_index"][0])))
+            generator = solver_generators(seed, batch, MODES[int(bool(ransac))], device)
             pose, ok = call_predict_pose(model, pred, batch, ransac, generator)
             out += [{**r, "_key": ransac} for r in _rows(pose, ok, batch)]
         return out
@@ -125,8 +147,8 @@ def predict_split_modes(model, loader, accelerator, modes: tuple[bool, ...], see
 
 def mode_rows(model, seed: int, modes: tuple[str, ...], device, on_batch=None):
     """``per_batch`` of :func:`map_split` for solver modes by name (:data:`MODES`; ``_key`` = mode),
-    seeded like :func:`pose_rows`; ``on_batch(batch, pred, poses)`` (``poses``: mode -> ``(SE2, ok)``)
-    sees every batch of this process (for figures)."""
+    with per-sample draws like :func:`pose_rows`; ``on_batch(batch, pred, poses)`` (``poses``: mode
+    -> ``(SE2, ok)``) sees every batch of this process (for figures)."""
     unknown = [m for m in modes if m not in MODES]
     if unknown or not modes:
         raise ValueError(f"solver modes {list(modes)}: expected a non-empty subset of {', '.join(MODES)}")
@@ -134,8 +156,7 @@ def mode_rows(model, seed: int, modes: tuple[str, ...], device, on_batch=None):
     def per_batch(pred, batch) -> list[dict]:
         poses, out = {}, []
         for mode in modes:
-            generator = torch.Generator(device=device)
-            generator.manual_seed(mix_seed(seed, int(batch["_index"][0])))
+            generator = solver_generators(seed, batch, mode, device)
             poses[mode] = call_predict_pose(model, pred, batch, mode == "ransac", generator)
             out += [{**r, "_key": mode} for r in _rows(*poses[mode], batch)]
         if on_batch is not None:
@@ -146,10 +167,12 @@ def mode_rows(model, seed: int, modes: tuple[str, ...], device, on_batch=None):
 
 
 def predict_modes(model, loader, accelerator, modes: tuple[str, ...], seed: int, max_batches: int = 0,
-                  progress: bool = False, on_batch=None, desc: str = "eval") -> dict[str, list[dict]]:
-    """Rows of every sample per solver mode by name, from one forward per batch (:func:`mode_rows`)."""
+                  progress: bool = False, on_batch=None, desc: str = "eval",
+                  sample_forward: bool = False) -> dict[str, list[dict]]:
+    """Rows of every sample per solver mode by name, from one forward per batch (:func:`mode_rows`;
+    ``sample_forward``: see :func:`map_split`)."""
     per_batch = mode_rows(model, seed, modes, accelerator.device, on_batch)
-    rows = map_split(model, loader, accelerator, per_batch, max_batches, progress, desc)
+    rows = map_split(model, loader, accelerator, per_batch, max_batches, progress, desc, sample_forward)
     out: dict[str, list[dict]] = {m: [] for m in modes}
     for r in rows:
         out[r.pop("_key")].append(r)
@@ -340,7 +363,8 @@ def run_evaluation(ckpt: str | Path, split: str = "test", modes: tuple[str, ...]
     collector = VizCollector(viz, cfg) if viz > 0 else None
     log.info("evaluating %s on %s (%d samples; %s) -> %s", ckpt, name, len(dataset), ", ".join(modes), out)
     rows_by_mode = predict_modes(model, loader, acc, modes, cfg.eval.seed, progress=progress,
-                                 on_batch=collector, desc=f"eval {name}")
+                                 on_batch=collector, desc=f"eval {name}",
+                                 sample_forward=cfg.eval.sample_forward)
     results: dict[str, dict] = {}
     for mode, rows in rows_by_mode.items():
         if len(rows) != len(dataset):
@@ -353,8 +377,12 @@ def run_evaluation(ckpt: str | Path, split: str = "test", modes: tuple[str, ...]
             (out / mode / "metrics.json").write_text(strict_json(results[mode]))
         if collector is not None:
             figures = write_figures(out, rows_by_mode, collector.samples, kitti)
+        from devices.fingerprint import machine_fingerprint
+
         meta = {"checkpoint": str(ckpt), "split": name, "split_arg": split, "dataset": cfg.data.dataset,
-                "device": str(acc.device)}
+                "device": str(acc.device), "batch_size": int(cfg.eval.batch_size),
+                "processes": int(acc.num_processes), "sample_forward": bool(cfg.eval.sample_forward),
+                "fingerprint": machine_fingerprint(str(acc.device))}
         (out / "metrics.json").write_text(strict_json({**results, "meta": meta}))
         md = markdown_table({f"{checkpoint_label(ckpt)} {name} ({m})": v for m, v in results.items()})
         (out / "metrics.md").write_text(md + figure_links(out, figures))
