@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+import sys
 
 import torch
 
@@ -27,15 +29,178 @@ def bind_run_device(cfg, log: logging.Logger | None = None):
     return dev
 
 
-def make_accelerator(dev, **kwargs):
-    """``accelerate.Accelerator`` on the bound device ``dev``; DeviceUnavailable when it came up elsewhere."""
+class EngineError(RuntimeError):
+    """The engine asked for (DeepSpeed) cannot engage here; the message says why. Never a fallback."""
+
+
+DEEPSPEED_MIN, DEEPSPEED_BELOW = "0.20.3", "0.21"  # the tested range (the Makefile installs it)
+
+
+def deepspeed_requested() -> bool:
+    """Does the launcher ask for DeepSpeed (``accelerate launch`` with a DeepSpeed config sets
+    ``ACCELERATE_USE_DEEPSPEED=true``; ``launch/launch.sh deepspeed`` does so)?"""
+    return os.environ.get("ACCELERATE_USE_DEEPSPEED", "false").strip().lower() in ("1", "true", "yes")
+
+
+def check_deepspeed(dev) -> None:
+    """Make DeepSpeed engage on ``dev`` or raise :class:`EngineError` naming why it cannot.
+
+    Checks that deepspeed is installed in the tested version range, that a launcher started
+    this process (``LOCAL_RANK``), and points DeepSpeed's accelerator at the bound device type
+    (``DS_ACCELERATOR``; a different value set by the user is refused, not overridden). Imports
+    nothing from deepspeed.
+    """
+    import importlib.metadata
+    import importlib.util
+
+    why = "ACCELERATE_USE_DEEPSPEED=true asks for DeepSpeed, but"
+    if importlib.util.find_spec("deepspeed") is None:
+        raise EngineError(f"{why} deepspeed is not installed: pip install --no-build-isolation "
+                          f"'deepspeed>={DEEPSPEED_MIN},<{DEEPSPEED_BELOW}' (or launch without DeepSpeed)")
+    version = importlib.metadata.version("deepspeed")
+    if not _version_in(version, DEEPSPEED_MIN, DEEPSPEED_BELOW):
+        raise EngineError(f"{why} deepspeed {version} is installed; geosem needs >={DEEPSPEED_MIN},"
+                          f"<{DEEPSPEED_BELOW} (ZeRO-2 bad-step skipping from the engine's gradient norm, "
+                          f"FP32 gradient communication)")
+    if "LOCAL_RANK" not in os.environ:
+        raise EngineError(f"{why} this process was not started by a launcher (LOCAL_RANK is unset): use "
+                          f"launch/launch.sh deepspeed CONFIG or accelerate launch --config_file "
+                          f"launch/accelerate_deepspeed_zero2.yaml")
+    want = {"cpu": "cpu", "cuda": "cuda", "npu": "npu"}.get(dev.type)
+    if want is None:
+        raise EngineError(f"{why} DeepSpeed has no accelerator for device type {dev.type!r}")
+    have = os.environ.get("DS_ACCELERATOR")
+    if have and have != want:
+        raise EngineError(f"{why} DS_ACCELERATOR={have} while run.device resolved to {dev.device}; unset "
+                          f"DS_ACCELERATOR or set it to {want}")
+    os.environ["DS_ACCELERATOR"] = want
+
+
+def _version_in(version: str, low: str, below: str) -> bool:
+    def key(v: str) -> tuple[int, ...]:
+        out = []
+        for part in v.split("+")[0].split(".")[:3]:
+            digits = "".join(ch for ch in part if ch.isdigit())
+            out.append(int(digits or 0))
+        return tuple(out + [0] * (3 - len(out)))
+
+    return key(low) <= key(version) < key(below)
+
+
+def _state_kwargs(dev) -> dict:
+    """``cpu=`` / process-group arguments of accelerate's state for ``dev`` and the asked-for engine.
+
+    Under DeepSpeed accelerate must not get ``cpu=True`` (it would run plain DDP, issue 27); on a
+    CPU the process group is gloo (accelerate finds no accelerator backend by itself there).
+    """
+    from devices import accelerate_cpu_flag
+
+    if not deepspeed_requested():
+        return {"cpu": accelerate_cpu_flag(dev)}
+    check_deepspeed(dev)
+    return {"cpu": False, "backend": "gloo"} if dev.type == "cpu" else {"cpu": False}
+
+
+def process_state(dev):
+    """accelerate's ``PartialState`` (the process group) for ``dev`` and the asked-for engine."""
+    from accelerate import PartialState
+
+    kwargs = _state_kwargs(dev)  # checks DeepSpeed (and sets DS_ACCELERATOR) before it is imported
+    if deepspeed_requested() and dev.type == "cpu":
+        _no_shm_op()
+    return PartialState(**kwargs)
+
+
+def _no_shm_op() -> None:
+    """On a CPU, DeepSpeed JIT-compiles a shared-memory all-reduce when its comm layer starts
+    (a minute of g++ in every fresh environment, and a stale lock if killed); gloo does the
+    collectives instead."""
+    import importlib
+
+    importlib.import_module("deepspeed.comm.torch").build_shm_op = lambda: None
+
+
+def make_accelerator(dev, allow_deepspeed: bool = False, **kwargs):
+    """``accelerate.Accelerator`` on the bound device ``dev``; DeviceUnavailable when it came up elsewhere.
+
+    DeepSpeed engages when the launcher asks for it (:func:`deepspeed_requested`) and the caller
+    can run under it (``allow_deepspeed``: training); otherwise, and whenever it cannot engage,
+    an :class:`EngineError` says why. Nothing falls back silently to plain DDP.
+    """
     from accelerate import Accelerator
 
-    from devices import accelerate_cpu_flag, check_bound_device
+    from devices import check_bound_device
 
-    acc = Accelerator(cpu=accelerate_cpu_flag(dev), **kwargs)
+    requested = deepspeed_requested()
+    if requested and not allow_deepspeed:
+        raise EngineError("ACCELERATE_USE_DEEPSPEED=true asks for DeepSpeed, which only `geosem train` "
+                          "runs under; run this command without the DeepSpeed launcher (unset "
+                          "ACCELERATE_USE_DEEPSPEED)")
+    cpu = _state_kwargs(dev)["cpu"]
+    process_state(dev)  # the process group first (on gloo for DeepSpeed on a CPU)
+    acc = Accelerator(cpu=cpu, **kwargs)
     check_bound_device(dev, acc.device)
+    if requested and str(acc.distributed_type) != "DistributedType.DEEPSPEED":
+        raise EngineError(f"ACCELERATE_USE_DEEPSPEED=true asks for DeepSpeed, but accelerate came up as "
+                          f"{acc.distributed_type} (an accelerate state made earlier in this process without "
+                          f"DeepSpeed?)")
     return acc
+
+
+def unwrap_model(acc, model: torch.nn.Module) -> torch.nn.Module:
+    """``acc.unwrap_model(model)`` without importing deepspeed when nobody asked for it.
+
+    accelerate's unwrap imports deepspeed whenever it is installed (to test for its engine class),
+    which prints DeepSpeed's accelerator warning in every process (issue 26). Without DeepSpeed
+    the wrappers are DDP / DataParallel (and ``torch.compile``'s ``_orig_mod``).
+    """
+    if "deepspeed" in sys.modules:
+        return acc.unwrap_model(model)
+    m = model
+    while True:
+        if isinstance(m, (torch.nn.parallel.DistributedDataParallel, torch.nn.DataParallel)):
+            m = m.module
+        elif "_orig_mod" in m.__dict__.get("_modules", {}):
+            m = m._orig_mod
+        else:
+            return m
+
+
+def deepspeed_stage(acc) -> int | None:
+    """The ZeRO stage of ``acc``'s DeepSpeed plugin, None when DeepSpeed is not engaged."""
+    if str(getattr(acc, "distributed_type", "")) != "DistributedType.DEEPSPEED":
+        return None
+    plugin = acc.state.deepspeed_plugin
+    return int(plugin.deepspeed_config.get("zero_optimization", {}).get("stage", plugin.zero_stage or 0))
+
+
+def engine_description(accelerator) -> dict:
+    """What runs the training step, for ``train.log``, ``<run>/engine.json`` and ``summary.json``.
+
+    ``{"engine": "deepspeed" | "ddp" | "single", "text": "...", "processes", "distributed_type",
+    "backend", "device", "zero_stage" (DeepSpeed), "gradient_communication_dtype" (DeepSpeed),
+    "deepspeed_version" (DeepSpeed)}``.
+    """
+    n = int(accelerator.num_processes)
+    dtype = str(accelerator.distributed_type).rsplit(".", 1)[-1]
+    backend = getattr(accelerator.state, "backend", None)
+    out = {"processes": n, "distributed_type": dtype, "backend": backend, "device": str(accelerator.device)}
+    stage = deepspeed_stage(accelerator)
+    if stage is not None:
+        import importlib.metadata
+
+        cfg = accelerator.state.deepspeed_plugin.deepspeed_config
+        comm = cfg.get("communication_data_type") or "fp32"
+        out.update(engine="deepspeed", zero_stage=stage, gradient_communication_dtype=comm,
+                   deepspeed_version=importlib.metadata.version("deepspeed"),
+                   text=f"DeepSpeed ZeRO stage {stage} on {n} process(es) ({backend}, {accelerator.device}; "
+                        f"gradients communicated in {comm})")
+    elif n > 1:
+        out.update(engine="ddp",
+                   text=f"DistributedDataParallel on {n} processes ({backend}, {accelerator.device})")
+    else:
+        out.update(engine="single", text=f"single process ({accelerator.device})")
+    return out
 
 
 def build_model(cfg) -> torch.nn.Module:

@@ -8,7 +8,9 @@ A checkpoint is a folder ``<run>/checkpoints/step_<N>/`` holding
 - ``trainer.json``: data position (epoch, step within epoch), global step, scheduler state,
   bad-step counters, best validation figure, batch plan;
 - ``rng_rank<r>.{safetensors,json}``: python / numpy / torch / device RNG states of process r;
-- ``config.yaml``: the resolved config (compared on resume).
+- ``config.yaml``: the resolved config (compared on resume);
+- under DeepSpeed, ``deepspeed/``: the engine's sharded checkpoint (:mod:`geosem.train.zero`;
+  ``optimizer.*`` is then empty: the optimizer state is in the shards).
 
 It is written into a hidden temporary folder named after this host and process (two writers
 never share one), every file fsynced, then renamed into place (``os.replace``), so a kill during
@@ -84,9 +86,10 @@ def restore_rng(state: dict[str, Any]) -> None:
 class CheckpointWriter:
     """Collective save: every process calls :meth:`save`; rank 0 writes the shared files."""
 
-    def __init__(self, run_dir: Path, accelerator, keep_last: int):
+    def __init__(self, run_dir: Path, accelerator, keep_last: int, engine=None):
         self.root = Path(run_dir) / "checkpoints"
         self.acc, self.keep_last = accelerator, keep_last
+        self.engine = engine  # a DeepSpeed engine: its sharded checkpoint goes into <step>/deepspeed/
         self.tag = _shared_tag(accelerator)
 
     def save(self, step: int, model_sd: dict, optim_sd: dict, trainer: dict, config_yaml: str,
@@ -98,6 +101,10 @@ class CheckpointWriter:
             tmp.mkdir(parents=True)
         self.acc.wait_for_everyone()
         save_state(tmp, f"rng_rank{self.acc.process_index}", capture_rng())
+        if self.engine is not None:  # collective: every process writes its ZeRO shard
+            from geosem.train.zero import save_engine_state
+
+            save_engine_state(self.engine, tmp / "deepspeed")
         if self.acc.is_main_process:
             self._write_shared(tmp, model_sd, optim_sd, trainer, config_yaml, encoder_path)
         self.acc.wait_for_everyone()

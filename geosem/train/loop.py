@@ -44,24 +44,22 @@ class Trainer:
 
     # ---- build ----------------------------------------------------------------------------
     def _setup(self, model) -> None:
-        from accelerate import PartialState
-
-        from devices import accelerate_cpu_flag, seed_everything, set_deterministic
+        from devices import seed_everything, set_deterministic
 
         cfg = self.cfg
         if cfg.run.deterministic:
             set_deterministic(True)
         self.device = build.bind_run_device(cfg, LOG)
-        processes = PartialState(cpu=accelerate_cpu_flag(self.device)).num_processes
+        processes = build.process_state(self.device).num_processes
         self.plan = resolve_batch(cfg.train.global_batch, cfg.train.per_device_batch, processes)
-        acc = build.make_accelerator(self.device, mixed_precision="no",
+        acc = build.make_accelerator(self.device, allow_deepspeed=True, mixed_precision="no",
                                      gradient_accumulation_steps=self.plan.accumulation)
         self.acc = acc
-        ds_plugin = getattr(acc.state, "deepspeed_plugin", None)
-        if ds_plugin is not None:  # the loaders are not prepared: fill DeepSpeed's "auto" sizes
-            ds_plugin.deepspeed_config["train_micro_batch_size_per_gpu"] = self.plan.per_device
-            ds_plugin.deepspeed_config["gradient_accumulation_steps"] = self.plan.accumulation
-            ds_plugin.deepspeed_config["train_batch_size"] = self.plan.global_batch
+        self.zero_stage = build.deepspeed_stage(acc)  # None: no DeepSpeed
+        if self.zero_stage is not None:
+            from geosem.train.zero import configure
+
+            configure(acc, cfg, self.plan)
         seed_everything(int(cfg.run.seed))
         model = model if model is not None else build.build_model(cfg)
         self.train_set = build.EpochSeeded(build.build_dataset(cfg, "train"), cfg.run.seed)
@@ -69,12 +67,26 @@ class Trainer:
         self._report_skipped_lines()
         self.loader = build.train_loader(cfg, self.train_set, self.plan, acc.process_index)
         self.total_steps = self._total_steps()
-        optimizer = build.build_optimizer(cfg, model)
-        self.model, self.optimizer = acc.prepare(model, optimizer)
-        self.scheduler = build.build_scheduler(cfg, self.optimizer.optimizer, self.total_steps)
+        if self.zero_stage is None:
+            optimizer = build.build_optimizer(cfg, model)
+            self.model, self.optimizer = acc.prepare(model, optimizer)
+            self.scheduler = build.build_scheduler(cfg, self.optimizer.optimizer, self.total_steps)
+        else:  # DeepSpeed builds the optimizer and the scheduler (geosem.train.zero)
+            from geosem.train.zero import prepare
+
+            self.model, self.optimizer, self.scheduler = prepare(acc, cfg, model, self.total_steps)
         seed_everything(int(build.mix_seed(cfg.run.seed, acc.process_index)) % 2**32)
-        self.ckpt = CheckpointWriter(self.run_dir, acc, cfg.train.keep_last)
+        self.ckpt = CheckpointWriter(self.run_dir, acc, cfg.train.keep_last,
+                                     engine=self.model if self.zero_stage is not None else None)
         self.tb = TBLogger(self.run_dir / "tb", acc.is_main_process)
+        self.engine = build.engine_description(acc)
+        self.grad_norm = float("nan")  # DeepSpeed: the engine's global gradient norm of the last step
+        LOG.info("engine: %s", self.engine["text"])
+        if acc.is_main_process:
+            from geosem.train.serialize import write_json
+
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            write_json(self.run_dir / "engine.json", self.engine)
         LOG.info("%s; %d steps per epoch, %d steps in all; device %s", self.plan.describe(),
                  self.steps_per_epoch, self.total_steps, acc.device)
 
@@ -102,7 +114,7 @@ class Trainer:
 
     @property
     def unwrapped(self) -> torch.nn.Module:
-        return self.acc.unwrap_model(self.model)
+        return build.unwrap_model(self.acc, self.model)
 
     # ---- resume ---------------------------------------------------------------------------
     def _resume(self, path: Path) -> None:
@@ -110,9 +122,15 @@ class Trainer:
 
         ck = load_checkpoint(path, self.acc.process_index)
         check_resume_config(ck["config_yaml"], self.cfg, path, extend=self.extend)
+        state = RunState.from_dict(ck["trainer"])
         load_model_weights(self.unwrapped, ck["model"], str(path / "model.safetensors"))
-        self.optimizer.optimizer.load_state_dict(ck["optimizer"])
-        self.state = RunState.from_dict(ck["trainer"])
+        if self.zero_stage is not None or state.engine == "deepspeed":
+            from geosem.train.zero import load_engine_state
+
+            load_engine_state(self, path, state)
+        else:
+            self.optimizer.optimizer.load_state_dict(ck["optimizer"])
+        self.state = state
         self.state.last_checkpoint = str(path)
         self.scheduler.load_state_dict(self.state.scheduler)
         if self.state.processes != self.plan.processes:
@@ -166,7 +184,12 @@ class Trainer:
             pred = self.model(batch)
             with fp32_region(pred, device=self.acc.device) as pred32, global_batch(self.acc.num_processes):
                 losses = self.unwrapped.loss(pred32, batch)
-            self.acc.backward(losses["total"])
+            if self.zero_stage is None:
+                self.acc.backward(losses["total"])
+            else:  # the engine steps inside backward: a non-finite term must reach its gradient norm
+                from geosem.train.zero import poisoned
+
+                self.acc.backward(poisoned(losses))
         self._last = ({k: v.detach() if torch.is_tensor(v) else v for k, v in pred.items()}, batch)
         return {k: v.detach().float() for k, v in losses.items()}
 
@@ -209,6 +232,12 @@ class Trainer:
             data_s += time.perf_counter() - td
             for k, v in self._micro_step(batch).items():
                 sums[k] = sums.get(k, 0) + v / self.plan.accumulation
+        if self.zero_stage is not None:
+            from geosem.train.zero import after_engine_step
+
+            mean, bad, stop = after_engine_step(self, sums)
+            synchronize(self.acc.device)
+            return mean, bad, stop, data_s, time.perf_counter() - t0 - data_s
         mean, bad, stop = self._agree(sums, self._grads_finite())
         if bad:
             self.optimizer.zero_grad(set_to_none=True)
@@ -277,8 +306,11 @@ class Trainer:
         if good:
             s.last_good_checkpoint = str(self.ckpt.root / f"step_{s.global_step:08d}")
         protect = (Path(before),) if before and not good else ()
+        s.engine = self.engine["engine"]
+        # under DeepSpeed the optimizer state is the engine's sharded checkpoint (CheckpointWriter)
+        optim_sd = self.optimizer.optimizer.state_dict() if self.zero_stage is None else {}
         path = self.ckpt.save(s.global_step, self.unwrapped.trainable_state_dict(),
-                              self.optimizer.optimizer.state_dict(), s.to_dict(), config_yaml(self.cfg),
+                              optim_sd, s.to_dict(), config_yaml(self.cfg),
                               str(self.cfg.model.encoder.path), protect=protect)
         s.last_checkpoint = str(path)
         return path

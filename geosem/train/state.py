@@ -32,6 +32,7 @@ class RunState:
     last_checkpoint: str = ""
     last_good_checkpoint: str = ""  # the newest checkpoint saved right after a finite step
     scheduler: dict = field(default_factory=dict)
+    engine: str = ""  # build.engine_description's "engine": "deepspeed" keeps its optimizer state sharded
 
     def to_dict(self) -> dict:
         d = asdict(self)
