@@ -92,6 +92,7 @@ def run(run_dir: Path, resume=None, stop_at_step: int = 0) -> dict:
             "optimizer_class": type(tr.model.basic_optimizer).__name__,
             "lr_scheduler": type(tr.model.lr_scheduler).__name__,
             "weights_dtype": sorted({str(p.dtype) for p in tr.unwrapped.parameters()}),
+            "trainable_numel": sum(p.numel() for p in tr.unwrapped.parameters() if p.requires_grad),
             "deepspeed_imported": "deepspeed" in sys.modules}
 
 
