@@ -23,7 +23,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q '$(TORCH)' $(TORCH_INDEX)
 	$(BIN)/pip install -q -e '.[dev,models]'
 	# deepspeed is an sdist that imports torch to build: without build isolation it installs in seconds
-	DS_BUILD_OPS=0 $(BIN)/pip install -q --no-build-isolation 'deepspeed>=0.15' || echo 'deepspeed not installed: its smoke test is skipped'
+	DS_BUILD_OPS=0 $(BIN)/pip install -q --no-build-isolation 'deepspeed>=0.20.3,<0.21' || echo 'deepspeed not installed: its smoke test is skipped'
 	touch $(STAMP)
 
 setup: $(STAMP)

@@ -1,5 +1,6 @@
-# DeepSpeed ZeRO-2 through accelerate, with torch_autocast bf16 (launch/deepspeed_zero2.json).
-# NOT DeepSpeed's `bf16` mode: that casts the whole module, the frozen backbone included.
+# DeepSpeed ZeRO-2 through accelerate (launch/deepspeed_zero2.json): FP32 weights and FP32
+# gradient communication; bf16 / fp16 / torch_autocast off (the model runs its own BF16 feature
+# region). The trainer fills the batch sizes, gradient_clipping and the optimizer (docs/training.md).
 compute_environment: LOCAL_MACHINE
 distributed_type: DEEPSPEED
 deepspeed_config:
