@@ -24,6 +24,7 @@ import geosem.models.build  # noqa: E402, F401
 # subcommand -> module; listed in the order users meet them
 COMMANDS = {
     "env": "devices.cli_env",
+    "doctor": "geosem.doctor",
     "synth": "geosem.data.synth.cli",
     "check-data": "geosem.data.check",
     "targets": "geosem.teachers.cli",

@@ -38,6 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from geosem.data.images import unit_float
 from geosem.geometry import SE2, BEVGrid
 from geosem.models.batchnorm import proj_norm
 from geosem.models.fg2 import GSFG2, _full_config, bev_grid, check_images
@@ -101,7 +102,7 @@ class ResNetFeatures(nn.Module):
         self.out_channels = w3
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = (x - self.mean) / self.std
+        x = (unit_float(x) - self.mean) / self.std  # uint8 from the loader: converted on the device
         x = F.max_pool2d(F.relu(self.bn1(self.conv1(x))), 3, 2, 1)
         return self.layer3(self.layer2(self.layer1(x)))
 

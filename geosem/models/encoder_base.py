@@ -13,6 +13,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from geosem.data.images import unit_float
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 INPUT_NORMS = ("fg2_unit", "imagenet")  # model.encoder.input_norm (docs/model.md "Encoders")
@@ -59,7 +61,8 @@ class Encoder(nn.Module):
         """``wrap``: a 360-degree panorama (roll-equivariant encoders pad its width circularly)."""
         if images.dim() != 4 or images.shape[1] != 3:
             raise ValueError(f"encoder input must be [B, 3, H, W] in [0, 1], got {list(images.shape)}")
-        x = self.normalise(self._fit_stride(images))
+        # uint8 from the loader: converted here, on the device
+        x = self.normalise(self._fit_stride(unit_float(images)))
         grad = contextlib.nullcontext() if self.trainable else torch.no_grad()
         with grad:
             if self.roll_equivariant:

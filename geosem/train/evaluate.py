@@ -25,7 +25,12 @@ from geosem.train.build import mix_seed
 
 
 def to_device(batch: dict, device: torch.device) -> dict:
-    return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+    """The batch on ``device``; its uint8 images converted to float32 in [0, 1] there
+    (:func:`geosem.data.images.float_images`: the host builds and copies uint8 only)."""
+    from geosem.data.images import float_images
+
+    moved = {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+    return float_images(moved)
 
 
 def call_predict_pose(model, pred: dict, batch: dict, ransac: bool, generator):

@@ -87,10 +87,11 @@ class ToyModel(nn.Module):
 
     def forward(self, batch: dict) -> dict:
         from devices import feature_region
+        from geosem.data.images import unit_float
 
         with feature_region(batch["sat"].device):
-            f_sat = self.encoder(batch["sat"])  # [B, 4, S, S]
-            f_grd = self.encoder(batch["grd"])  # [B, 4, Hg, Wg]
+            f_sat = self.encoder(unit_float(batch["sat"]))  # [B, 4, S, S]
+            f_grd = self.encoder(unit_float(batch["grd"]))  # [B, 4, Hg, Wg]
         f_sat, f_grd = f_sat.float(), f_grd.float()
         heat = self.sat_head(f_sat)[:, 0]  # [B, S, S]
         yaw_cs = self.yaw_head(f_grd.flatten(1))  # [B, 2]
