@@ -54,8 +54,11 @@ def save(fig, path: str | Path, dpi: int = 110) -> Path:
 
 
 def to_hwc(img) -> np.ndarray:
-    """``[3, H, W]`` / ``[H, W, 3]`` / ``[H, W]`` tensor or array -> float ``[H, W, (3)]`` in [0, 1]."""
+    """``[3, H, W]`` / ``[H, W, 3]`` / ``[H, W]`` tensor or array -> float ``[H, W, (3)]`` in [0, 1]
+    (uint8 images, as the loader gives them, are divided by 255)."""
+    scale = 1.0 / 255.0 if str(getattr(img, "dtype", "")) in ("torch.uint8", "uint8") else 1.0
     a = img.detach().float().cpu().numpy() if hasattr(img, "detach") else np.asarray(img, dtype=np.float32)
+    a = a * scale if scale != 1.0 else a
     if a.ndim == 3 and a.shape[0] in (1, 3) and a.shape[-1] not in (1, 3):
         a = np.moveaxis(a, 0, -1)
     if a.ndim == 3 and a.shape[-1] == 1:

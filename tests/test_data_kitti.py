@@ -126,7 +126,7 @@ def test_presented_tile_shows_the_camera_where_the_label_says(kroot, mode):
     for i in range(len(ds)):
         s, m = ds[i], ds.describe(i)
         rc = SatelliteCanvas(128, 128, float(s["sat_mpp"])).to_pixels(s["gt_xy_m"].double())
-        pix = s["sat"][:, int(rc[0]), int(rc[1])] * 255
+        pix = s["sat"][:, int(rc[0]), int(rc[1])].float()  # uint8 0..255
         cam_xy = torch.tensor(_expected_xy(_heading(kroot, m.sample_id), 0, 0, 20.0))
         cam_nat = SatelliteCanvas(128, 128, m.mpp_native).to_pixels(cam_xy)
         want = cam_nat.flip(0) * 255 / 128  # (col, row) -> (R, G)

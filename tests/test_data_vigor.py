@@ -91,7 +91,8 @@ def test_sample_values_known_orientation(vroot):
     dr, dc = float(line[2]), float(line[3])  # -139, -34
     mpp_native = CITY_MPP_640["NewYork"] * 640 / 128
     assert s["grd"].shape == (3, 32, 64) and s["sat"].shape == (3, 64, 64)
-    assert s["grd"].dtype == torch.float32 and 0 <= s["grd"].min() and s["grd"].max() <= 1
+    assert s["grd"].dtype == torch.uint8 and s["sat"].dtype == torch.uint8  # float32 on the device
+    assert s["grd"].max() > 1  # 0..255, not [0, 1]
     assert s["camera"] == "equirect" and s["sample_id"] == "NewYork/" + line[0].split(",")[0]
     np.testing.assert_allclose(s["gt_rowcol_px"], [(320 + dr) / 5, (320 - dc) / 5], atol=1e-4)
     np.testing.assert_allclose(s["gt_xy_m"], [-dc / 5 * mpp_native, -dr / 5 * mpp_native], rtol=1e-5)

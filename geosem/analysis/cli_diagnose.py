@@ -130,7 +130,8 @@ def diagnose_checkpoint(ckpt: Path, split: str = "val", max_samples: int = 0, ou
     name = split_name(cfg, dataset, split)
     if max_samples > 0:
         dataset = torch.utils.data.Subset(dataset, range(min(max_samples, len(dataset))))
-    loader = build.eval_loader(cfg, dataset, acc.num_processes, acc.process_index, cfg.eval.batch_size)
+    loader = build.eval_loader(cfg, dataset, acc.num_processes, acc.process_index, cfg.eval.batch_size,
+                               pin=build.pin_memory_for(acc.device))
     out = Path(out) if out else run_dir_of(ckpt) / "diagnose" / f"{checkpoint_label(ckpt)}_{name}"
     rows = map_split(model, loader, acc, _per_batch(cfg, out, viz_k))
     if len(rows) != len(dataset):

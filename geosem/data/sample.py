@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from geosem.data import resized
-from geosem.data.io import DataError, inside_root, read_rgb, resize_map, to_chw_float
+from geosem.data.io import DataError, inside_root, read_rgb, resize_map
 from geosem.geometry import SE2, SatelliteCanvas
 
 log = logging.getLogger(__name__)
@@ -223,18 +223,19 @@ class CrossViewDataset(torch.utils.data.Dataset):
         """The per-sample augmentation and the conversion to tensors: the panorama and its
         targets rolled by ``m.roll_cols`` columns (one copy each: roll, layout and dtype
         together), the tile and its targets warped by ``m.sat_warp``. Returns ``grd`` / ``sat``
-        float32 ``[3, H, W]`` in [0, 1], ``grd_native`` and the ``tgt_*`` tensors."""
+        uint8 ``[3, H, W]`` (converted to float32 on the device: :mod:`geosem.data.images`),
+        ``grd_native`` and the ``tgt_*`` tensors."""
         out = {"grd_native": views["grd_native"]} if "grd_native" in views else {}
         k = m.roll_cols
         if "grd" in views:
-            out["grd"] = rolled(views["grd"], k, torch.float32, hwc=True).div_(255.0)
+            out["grd"] = rolled(views["grd"], k, torch.uint8, hwc=True)
         for key, dtype in GRD_TARGET_DTYPES.items():
             if key in views:
                 out[key] = rolled(views[key], k, dtype)
         M = self._warp_M(m) if m.sat_warp is not None else None
         if "sat" in views:
             sat = views["sat"] if M is None else warp_tile(views["sat"], M, cv2.INTER_LINEAR)
-            out["sat"] = to_chw_float(sat)
+            out["sat"] = torch.from_numpy(np.ascontiguousarray(sat)).permute(2, 0, 1)  # uint8 [3, H, W]
         for key in ("tgt_sat_height", "tgt_sat_sem"):
             if key in views:
                 arr = views[key].astype(np.float32, copy=False) if M is not None else views[key]

@@ -263,11 +263,37 @@ class EpochSeeded(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.dataset)
 
-    def __getitem__(self, i: int):
+    def __getitem__(self, key):
+        """``key``: an index (of :attr:`epoch`) or ``(epoch, index)`` from :class:`EpochIndices`,
+        which persistent DataLoader workers need (their copy of ``self.epoch`` is never updated)."""
+        epoch, i = key if isinstance(key, tuple) else (self.epoch, key)
+        if epoch != self.epoch:
+            self.set_epoch(epoch)
         with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(mix_seed(self.seed, self.epoch, i))
+            torch.manual_seed(mix_seed(self.seed, epoch, i))
             item = self.dataset[i]
         return {**item, "_index": torch.tensor(i)} if isinstance(item, dict) else item
+
+
+class EpochIndices(torch.utils.data.Sampler):
+    """``(epoch, index)`` pairs of a :class:`~geosem.train.batching.TrainSampler` (whose other
+    attributes it passes through): the epoch travels with every index to the workers, so
+    persistent workers load the epoch the main process is in."""
+
+    def __init__(self, sampler):
+        self.sampler = sampler
+
+    def __getattr__(self, name: str):
+        if name == "sampler":
+            raise AttributeError(name)
+        return getattr(self.sampler, name)
+
+    def __iter__(self):
+        epoch = self.sampler.epoch
+        return ((epoch, i) for i in self.sampler)
+
+    def __len__(self) -> int:
+        return len(self.sampler)
 
 
 def draw_seeds(seed: int, step: int, index: torch.Tensor) -> torch.Tensor:
@@ -298,14 +324,24 @@ def _worker_init(workers: int):
     return worker_init
 
 
-def train_loader(cfg, dataset: EpochSeeded, plan: BatchPlan, rank: int) -> torch.utils.data.DataLoader:
-    """The training loader, with its own generator (see :func:`seed_train_loader`)."""
-    sampler = TrainSampler(len(dataset), plan, rank, cfg.run.seed)
+def train_loader(cfg, dataset: EpochSeeded, plan: BatchPlan, rank: int, pin: bool = False
+                 ) -> torch.utils.data.DataLoader:
+    """The training loader, with its own generator (see :func:`seed_train_loader`).
+
+    Its workers are persistent (started once, not at every epoch or resume); every index carries
+    its epoch (:class:`EpochIndices`). ``pin``: page-locked batches for the copy to an
+    accelerator (``non_blocking``)."""
+    sampler = EpochIndices(TrainSampler(len(dataset), plan, rank, cfg.run.seed))
     workers = int(cfg.data.num_workers)
     return torch.utils.data.DataLoader(
         dataset, batch_size=plan.per_device, sampler=sampler, collate_fn=collate_fn(cfg),
-        num_workers=workers, worker_init_fn=_worker_init(workers),
-        persistent_workers=False, drop_last=False, generator=torch.Generator())
+        num_workers=workers, worker_init_fn=_worker_init(workers), pin_memory=pin,
+        persistent_workers=workers > 0, drop_last=False, generator=torch.Generator())
+
+
+def pin_memory_for(device) -> bool:
+    """Pin the loaders' batches for ``device``: an accelerator (CUDA / NPU), not the CPU."""
+    return str(device).split(":")[0] in ("cuda", "npu")
 
 
 def seed_train_loader(loader: torch.utils.data.DataLoader, seed: int, rank: int, epoch: int) -> None:
@@ -321,7 +357,8 @@ def seed_train_loader(loader: torch.utils.data.DataLoader, seed: int, rank: int,
     loader.generator.manual_seed(mix_seed(seed, rank, epoch, 0x10AD))
 
 
-def eval_loader(cfg, dataset, processes: int, rank: int, batch_size: int) -> torch.utils.data.DataLoader:
+def eval_loader(cfg, dataset, processes: int, rank: int, batch_size: int, pin: bool = False
+                ) -> torch.utils.data.DataLoader:
     sampler = EvalSampler(len(dataset), processes, rank)
     indexed = Indexed(dataset)
     workers = int(cfg.data.num_workers)
@@ -329,7 +366,7 @@ def eval_loader(cfg, dataset, processes: int, rank: int, batch_size: int) -> tor
     generator.manual_seed(mix_seed(cfg.eval.seed, rank))
     return torch.utils.data.DataLoader(
         indexed, batch_size=batch_size, sampler=sampler, collate_fn=collate_fn(cfg),
-        num_workers=workers, worker_init_fn=_worker_init(workers), generator=generator)
+        num_workers=workers, worker_init_fn=_worker_init(workers), generator=generator, pin_memory=pin)
 
 
 class Indexed(torch.utils.data.Dataset):

@@ -340,7 +340,8 @@ def run_evaluation(ckpt: str | Path, split: str = "test", modes: tuple[str, ...]
     name = split_name(cfg, dataset, split)
     dataset = fixed_subset(dataset, cfg.eval.max_samples, cfg.eval.seed)
     out = Path(out) if out else default_eval_dir(ckpt, name)
-    loader = build.eval_loader(cfg, dataset, acc.num_processes, acc.process_index, cfg.eval.batch_size)
+    loader = build.eval_loader(cfg, dataset, acc.num_processes, acc.process_index, cfg.eval.batch_size,
+                               pin=build.pin_memory_for(acc.device))
     kitti = cfg.data.dataset == "kitti"
     collector = VizCollector(viz, cfg) if viz > 0 else None
     log.info("evaluating %s on %s (%d samples; %s) -> %s", ckpt, name, len(dataset), ", ".join(modes), out)

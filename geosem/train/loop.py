@@ -65,7 +65,8 @@ class Trainer:
         self.train_set = build.EpochSeeded(build.build_dataset(cfg, "train"), cfg.run.seed)
         self.val_set = build.build_dataset(cfg, "val") if cfg.train.val_every >= 0 else None
         self._report_skipped_lines()
-        self.loader = build.train_loader(cfg, self.train_set, self.plan, acc.process_index)
+        self.loader = build.train_loader(cfg, self.train_set, self.plan, acc.process_index,
+                                         pin=build.pin_memory_for(acc.device))
         self.total_steps = self._total_steps()
         if self.zero_stage is None:
             optimizer = build.build_optimizer(cfg, model)
@@ -270,7 +271,7 @@ class Trainer:
     def validate(self) -> dict[str, float]:
         """Metrics of the validation split (``loc_mean_m``, ``n_failed``, ...; see metrics.py)."""
         loader = build.eval_loader(self.cfg, self.val_set, self.acc.num_processes, self.acc.process_index,
-                                   self.cfg.eval.batch_size)
+                                   self.cfg.eval.batch_size, pin=build.pin_memory_for(self.acc.device))
         n = self.cfg.train.val_max_samples
         max_batches = -(-n // (self.cfg.eval.batch_size * self.acc.num_processes)) if n > 0 else 0
         samples = VizCollector(self.cfg.train.val_images, self.cfg) if self._log_images() else None
