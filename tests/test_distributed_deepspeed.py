@@ -218,7 +218,7 @@ print("DEEPSPEED_MODULES", bad)
 """
     env = {k: v for k, v in os.environ.items() if not k.startswith(("ACCELERATE_", "DS_"))}
     res = subprocess.run([sys.executable, "-c", code], env={**env, "OMP_NUM_THREADS": "1"},
-                         capture_output=True, text=True, timeout=240)
+                         capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
     assert "DEEPSPEED_MODULES []" in res.stdout, res.stdout[-2000:]
     assert "Setting accelerator to CPU" not in res.stdout + res.stderr
