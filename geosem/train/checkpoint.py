@@ -41,6 +41,7 @@ from safetensors.torch import load_file
 from geosem.train.serialize import fsync_dir, join_state, save_state, write_json, write_tensors
 
 STEP_RE = re.compile(r"^step_(\d{8})$")
+ENGINE_TAG = "zero"  # the DeepSpeed engine checkpoint's tag (folder under <step>/deepspeed/)
 SHARED_FILES = ("model.safetensors", "optimizer.json", "optimizer.safetensors", "config.yaml", "trainer.json")
 
 
@@ -101,10 +102,9 @@ class CheckpointWriter:
             tmp.mkdir(parents=True)
         self.acc.wait_for_everyone()
         save_state(tmp, f"rng_rank{self.acc.process_index}", capture_rng())
-        if self.engine is not None:  # collective: every process writes its ZeRO shard
-            from geosem.train.zero import save_engine_state
-
-            save_engine_state(self.engine, tmp / "deepspeed")
+        if self.engine is not None:  # collective: every process writes its ZeRO shard (geosem.train.zero)
+            self.engine.save_checkpoint(str(tmp / "deepspeed"), tag=ENGINE_TAG, save_latest=True,
+                                        exclude_frozen_parameters=True)
         if self.acc.is_main_process:
             self._write_shared(tmp, model_sd, optim_sd, trainer, config_yaml, encoder_path)
         self.acc.wait_for_everyone()

@@ -39,8 +39,8 @@ import torch
 
 from geosem.train import build
 from geosem.train.build import EngineError
-
-TAG = "zero"  # the engine checkpoint's tag (folder name under <step>/deepspeed/)
+from geosem.train.checkpoint import ENGINE_TAG as TAG  # noqa: E402  (the engine checkpoint's tag)
+from geosem.train.checkpoint import CheckpointError
 
 
 def configure(acc, cfg, plan) -> dict:
@@ -133,19 +133,12 @@ def after_engine_step(tr, sums: dict[str, torch.Tensor]) -> tuple[dict, list[str
     return mean, bad, stop
 
 
-def save_engine_state(engine, folder: Path) -> None:
-    """The engine's sharded checkpoint into ``folder`` (every process calls it)."""
-    engine.save_checkpoint(str(folder), tag=TAG, save_latest=True, exclude_frozen_parameters=True)
-
-
 def load_engine_state(tr, path: Path, state) -> None:
     """Restore the engine's optimizer / scheduler / master-weight shards from checkpoint ``path``.
 
     CheckpointError (naming why) for a checkpoint without DeepSpeed state, one resumed without
     DeepSpeed, or one saved by another number of processes.
     """
-    from geosem.train.checkpoint import CheckpointError
-
     folder = Path(path) / "deepspeed"
     if tr.zero_stage is None:
         raise CheckpointError(f"{path} was trained under DeepSpeed: its optimizer state is the engine's "
