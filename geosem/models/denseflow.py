@@ -45,6 +45,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from geosem.data.images import unit_float
 from geosem.geometry import SE2, BEVGrid
 from geosem.models.batchnorm import proj_norm
 from geosem.models.fg2 import GSFG2, _full_config, bev_grid, check_images
@@ -120,6 +121,7 @@ class ResNetFeatures(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``x``: RGB in [0, 1]; normalised here, in the model's input path (``input_norm``)."""
+        x = unit_float(x)  # uint8 from the loader: converted on the device
         if self.input_norm == "imagenet":
             x = (x - self.mean.to(x)) / self.std.to(x)
         x = F.max_pool2d(F.relu(self.bn1(self.conv1(x))), 3, 2, 1)

@@ -25,7 +25,12 @@ from geosem.train.build import eval_draw_seeds
 
 
 def to_device(batch: dict, device: torch.device) -> dict:
-    return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+    """The batch on ``device``; its uint8 images converted to float32 in [0, 1] there
+    (:func:`geosem.data.images.float_images`: the host builds and copies uint8 only)."""
+    from geosem.data.images import float_images
+
+    moved = {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+    return float_images(moved)
 
 
 def call_predict_pose(model, pred: dict, batch: dict, ransac: bool, generator):
@@ -358,7 +363,8 @@ def run_evaluation(ckpt: str | Path, split: str = "test", modes: tuple[str, ...]
     name = split_name(cfg, dataset, split)
     dataset = fixed_subset(dataset, cfg.eval.max_samples, cfg.eval.seed)
     out = Path(out) if out else default_eval_dir(ckpt, name)
-    loader = build.eval_loader(cfg, dataset, acc.num_processes, acc.process_index, cfg.eval.batch_size)
+    loader = build.eval_loader(cfg, dataset, acc.num_processes, acc.process_index, cfg.eval.batch_size,
+                               pin=build.pin_memory_for(acc.device))
     kitti = cfg.data.dataset == "kitti"
     collector = VizCollector(viz, cfg) if viz > 0 else None
     log.info("evaluating %s on %s (%d samples; %s) -> %s", ckpt, name, len(dataset), ", ".join(modes), out)

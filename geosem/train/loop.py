@@ -57,34 +57,46 @@ class Trainer:
         cfg = self.cfg
         self.device, processes = build.start_processes(cfg, LOG)
         self.plan = resolve_batch(cfg.train.global_batch, cfg.train.per_device_batch, processes)
-        acc = build.make_accelerator(self.device, mixed_precision="no",
+        acc = build.make_accelerator(self.device, allow_deepspeed=True, mixed_precision="no",
                                      gradient_accumulation_steps=self.plan.accumulation)
         self.acc = acc
-        ds_plugin = getattr(acc.state, "deepspeed_plugin", None)
-        if ds_plugin is not None:  # the loaders are not prepared: fill DeepSpeed's "auto" sizes
-            # DeepSpeed checks micro x accumulation x world == train_batch_size, which an uneven
-            # split breaks; its sizes only enter its logs (the loop draws and scales the batches)
-            micro = self.plan.shard(acc.process_index)
-            ds_plugin.deepspeed_config["train_micro_batch_size_per_gpu"] = micro
-            ds_plugin.deepspeed_config["gradient_accumulation_steps"] = self.plan.accumulation
-            ds_plugin.deepspeed_config["train_batch_size"] = micro * self.plan.accumulation * processes
+        self.zero_stage = build.deepspeed_stage(acc)  # None: no DeepSpeed
+        if self.zero_stage is not None:
+            from geosem.train.zero import configure
+
+            configure(acc, cfg, self.plan)
         seed_everything(int(cfg.run.seed))
         model = model if model is not None else build.build_model(cfg)
         self.train_set = build.EpochSeeded(build.build_dataset(cfg, "train"), cfg.run.seed)
         self.val_set = build.build_dataset(cfg, "val") if cfg.train.val_every >= 0 else None
         self._report_skipped_lines()
-        self.loader = build.train_loader(cfg, self.train_set, self.plan, acc.process_index)
+        self.loader = build.train_loader(cfg, self.train_set, self.plan, acc.process_index,
+                                         pin=build.pin_memory_for(acc.device))
         self.total_steps = self._total_steps()
         build.check_protocol(cfg)
-        if ds_plugin is not None and str(cfg.train.protocol) != "shared":
+        if self.zero_stage is not None and str(cfg.train.protocol) != "shared":
             raise ValueError(f"train.protocol={cfg.train.protocol} restarts the optimiser mid-run, which "
                              f"this loop does not do inside DeepSpeed's engine; use a DDP launch")
-        optimizer = build.build_optimizer(cfg, model)
-        self.model, self.optimizer = acc.prepare(model, optimizer)
-        self.scheduler = build.build_scheduler(cfg, self.optimizer.optimizer, self.total_steps)
+        if self.zero_stage is None:
+            optimizer = build.build_optimizer(cfg, model)
+            self.model, self.optimizer = acc.prepare(model, optimizer)
+            self.scheduler = build.build_scheduler(cfg, self.optimizer.optimizer, self.total_steps)
+        else:  # DeepSpeed builds the optimizer and the scheduler (geosem.train.zero)
+            from geosem.train.zero import prepare
+
+            self.model, self.optimizer, self.scheduler = prepare(acc, cfg, model, self.total_steps)
         seed_everything(int(build.mix_seed(cfg.run.seed, acc.process_index)) % 2**32)
-        self.ckpt = CheckpointWriter(self.run_dir, acc, cfg.train.keep_last)
+        self.ckpt = CheckpointWriter(self.run_dir, acc, cfg.train.keep_last,
+                                     engine=self.model if self.zero_stage is not None else None)
         self.tb = TBLogger(self.run_dir / "tb", acc.is_main_process)
+        self.engine = build.engine_description(acc)
+        self.grad_norm = float("nan")  # DeepSpeed: the engine's global gradient norm of the last step
+        LOG.info("engine: %s", self.engine["text"])
+        if acc.is_main_process:
+            from geosem.train.serialize import write_json
+
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            write_json(self.run_dir / "engine.json", self.engine)
         LOG.info("%s; %d steps per epoch, %d steps in all; device %s", self.plan.describe(),
                  self.steps_per_epoch, self.total_steps, acc.device)
 
@@ -112,7 +124,7 @@ class Trainer:
 
     @property
     def unwrapped(self) -> torch.nn.Module:
-        return self.acc.unwrap_model(self.model)
+        return build.unwrap_model(self.acc, self.model)
 
     # ---- resume ---------------------------------------------------------------------------
     def _resume(self, path: Path) -> None:
@@ -120,12 +132,18 @@ class Trainer:
 
         ck = load_checkpoint(path, self.acc.process_index)
         check_resume_config(ck["config_yaml"], self.cfg, path, extend=self.extend)
+        state = RunState.from_dict(ck["trainer"])
         load_model_weights(self.unwrapped, ck["model"], str(path / "model.safetensors"))
-        self.state = RunState.from_dict(ck["trainer"])
+        self.state = state
         if self.state.phase:  # the pose phase's scheduler (built first: it resets the learning rate)
             self.scheduler = build.build_scheduler(self.cfg, self.optimizer.optimizer, self.total_steps,
                                                    self.state.phase)
-        self.optimizer.optimizer.load_state_dict(ck["optimizer"])
+        if self.zero_stage is not None or state.engine == "deepspeed":
+            from geosem.train.zero import load_engine_state
+
+            load_engine_state(self, path, state)
+        else:
+            self.optimizer.optimizer.load_state_dict(ck["optimizer"])
         self.state.last_checkpoint = str(path)
         from geosem.train.ranks import assert_same
 
@@ -185,7 +203,12 @@ class Trainer:
                 pred = self.model(batch)
             with fp32_region(pred, device=self.acc.device) as pred32, global_batch(self.acc.num_processes):
                 losses = self.unwrapped.loss(pred32, batch)
-            self.acc.backward(losses["total"])
+            if self.zero_stage is None:
+                self.acc.backward(losses["total"])
+            else:  # the engine steps inside backward: a non-finite term must reach its gradient norm
+                from geosem.train.zero import poisoned
+
+                self.acc.backward(poisoned(losses))
         self._last = ({k: v.detach() if torch.is_tensor(v) else v for k, v in pred.items()}, batch)
         return {k: v.detach().float() for k, v in losses.items()}
 
@@ -269,6 +292,12 @@ class Trainer:
             data_s += time.perf_counter() - td
             for k, v in self._counted_micro_step(batch).items():
                 sums[k] = sums.get(k, 0) + v / self.plan.accumulation
+        if self.zero_stage is not None:
+            from geosem.train.zero import after_engine_step
+
+            mean, bad, stop = after_engine_step(self, sums)
+            synchronize(self.acc.device)
+            return mean, bad, stop, data_s, time.perf_counter() - t0 - data_s
         mean, bad, stop = self._agree(sums, self._grads_finite())
         if bad:
             self.optimizer.zero_grad(set_to_none=True)
@@ -303,7 +332,7 @@ class Trainer:
         val = self.val_set  # the first n samples exactly: the set does not depend on batch or process count
         val = torch.utils.data.Subset(val, range(n)) if 0 < n < len(val) else val
         loader = build.eval_loader(self.cfg, val, self.acc.num_processes, self.acc.process_index,
-                                   self.cfg.eval.batch_size)
+                                   self.cfg.eval.batch_size, pin=build.pin_memory_for(self.acc.device))
         samples = VizCollector(self.cfg.train.val_images, self.cfg) if self._log_images() else None
         rows = predict_modes(self.unwrapped, loader, self.acc, ("no_ransac",), self.cfg.eval.seed,
                              progress=self.cfg.train.progress, on_batch=samples, desc="validation",
@@ -338,8 +367,11 @@ class Trainer:
         if good:
             s.last_good_checkpoint = str(self.ckpt.root / f"step_{s.global_step:08d}")
         protect = (Path(before),) if before and not good else ()
+        s.engine = self.engine["engine"]
+        # under DeepSpeed the optimizer state is the engine's sharded checkpoint (CheckpointWriter)
+        optim_sd = self.optimizer.optimizer.state_dict() if self.zero_stage is None else {}
         path = self.ckpt.save(s.global_step, self.unwrapped.trainable_state_dict(),
-                              self.optimizer.optimizer.state_dict(), s.to_dict(), config_yaml(self.cfg),
+                              optim_sd, s.to_dict(), config_yaml(self.cfg),
                               str(self.cfg.model.encoder.path), protect=protect)
         s.last_checkpoint = str(path)
         return path

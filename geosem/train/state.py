@@ -34,6 +34,7 @@ class RunState:
     last_good_checkpoint: str = ""  # the newest checkpoint saved right after a finite step
     scheduler: dict = field(default_factory=dict)
     phase: int = 0  # train.protocol denseflow: 0 before the restart at the pose phase, 1 after
+    engine: str = ""  # build.engine_description's "engine": "deepspeed" keeps its optimizer state sharded
 
     def to_dict(self) -> dict:
         d = asdict(self)
