@@ -245,12 +245,16 @@ def test_paper_denseflow_builds_with_the_references_parameter_count(tmp_path):
     cfg = load_config(CONFIG_DIR / "vigor_cross_unknown_denseflow.yaml",
                       [f"model.denseflow.weights_path={path}"])
     model = build_model(cfg)
-    assert sum(p.numel() for p in model.parameters()) == 29_846_339
+    # the reference's conv biases right before an instance norm cancel exactly (identically zero
+    # gradient, issue 24) and are not built: count them back to compare with the reference
+    cancelled = sum(m.out_channels for m in model.modules() if getattr(m, "cancelled_bias", None))
+    assert cancelled == 6_656
+    assert sum(p.numel() for p in model.parameters()) + cancelled == 29_846_339
     assert sum(p.numel() for p in model.update.mask_head.parameters()) == 443_200
     gs = build_model(load_config(CONFIG_DIR / "vigor_cross_unknown_gs_denseflow.yaml",
                                  [f"model.denseflow.weights_path={path}"]))
     heads = sum(p.numel() for m in (gs.radial, gs.vertical, gs.semantic) for p in m.parameters())
-    assert sum(p.numel() for p in gs.parameters()) == 29_846_339 + heads == 30_070_599
+    assert sum(p.numel() for p in gs.parameters()) + cancelled == 29_846_339 + heads == 30_070_599
 
 
 @pytest.mark.parametrize("name", ["vigor_cross_unknown_denseflow", "vigor_same_unknown_gs_denseflow"])
