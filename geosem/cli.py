@@ -85,11 +85,19 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if extra:  # reported by the subcommand's parser, with the subcommand's usage
         parsers[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
+    code = 1  # an exception escaping the command: Python prints it and exits 1
     try:
-        return int(modules[args.command].run(args) or 0)
+        code = int(modules[args.command].run(args) or 0)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
-        return 130
+        code = 130
+    finally:
+        if argv is None:  # the process's own command: every exit path ends it (geosem/exits.py)
+            from geosem.exits import arm_exit_watchdog, reap_children
+
+            reap_children()
+            arm_exit_watchdog(code)
+    return code
 
 
 if __name__ == "__main__":

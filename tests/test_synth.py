@@ -264,16 +264,16 @@ def test_cli_rejects_unknown_preset(tmp_path, capsys):
 
 
 def test_regeneration_clears_only_own_folders(tmp_path):
-    from geosem.data.synth.generate import _fresh_root
+    from geosem.data.synth.generate import _check_ours, _fresh_root
 
     own = tmp_path / "VIGOR"
     _fresh_root(own)
     (own / "stale.jpg").write_bytes(b"x")
-    _fresh_root(own)
-    assert not (own / "stale.jpg").exists() and (own / ".geosem_synth").is_file()
+    _check_ours(own)  # ours (marker): a regeneration may replace it
+    assert (own / ".geosem_synth").is_file()
     foreign = tmp_path / "KITTI"
     foreign.mkdir()
     (foreign / "real.png").write_bytes(b"x")
     with pytest.raises(ValueError, match="not written by `geosem synth`"):
-        _fresh_root(foreign)
+        _check_ours(foreign)
     assert (foreign / "real.png").exists()

@@ -105,6 +105,10 @@ def folder_metrics(folder: Path) -> dict[str, Metric]:
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: no such folder")
     out: dict[str, Metric] = {}
+    modes = [m for m in EVAL_MODES if (folder / m / "predictions.csv").is_file()]
+    if modes and not (folder / "metrics.json").is_file():  # geosem eval writes it last
+        raise FileNotFoundError(f"{folder}: incomplete evaluation folder ({'/'.join(modes)}/predictions.csv "
+                                f"but no metrics.json: its evaluation was interrupted); rerun geosem eval")
     if (folder / "predictions.csv").is_file():
         out.update({f"{folder.name}/{k}": v for k, v in
                     pose_metrics(folder / "predictions.csv", _is_kitti(folder)).items()})

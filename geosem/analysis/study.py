@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
+import os
 import shutil
 import sys
 import time
@@ -154,7 +156,7 @@ class RunState:
 
     def save(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_suffix(".tmp")
+        tmp = self.path.with_suffix(f".tmp-{os.getpid()}")  # two study processes never share one
         tmp.write_text(json.dumps(self.data, indent=1))
         tmp.replace(self.path)
 
@@ -162,13 +164,17 @@ class RunState:
 def checkpoint_of(run: Run, kind: str) -> tuple[Path, int]:
     """``(folder, step)`` of the run's ``last`` or ``best`` checkpoint (``best`` falls back to
     ``last`` when the run never validated)."""
-    from geosem.train.checkpoint import latest_checkpoint
+    from geosem.train.checkpoint import CheckpointError, best_for_reading, latest_checkpoint
 
     last = latest_checkpoint(run.dir)
     if last is None:
         raise StudyError(f"run {run.key}: no checkpoint under {run.dir / 'checkpoints'}")
-    best = run.dir / "checkpoints" / "best"
-    path = best if kind == "best" and (best / "trainer.json").is_file() else last
+    path = last
+    if kind == "best":  # best/ verified against trainer.json (re-copied after a kill), never silently last
+        try:
+            path = best_for_reading(run.dir, logging.getLogger("geosem.train")) or last
+        except CheckpointError as e:
+            raise StudyError(f"run {run.key}: {e}") from None
     return path, int(json.loads((path / "trainer.json").read_text())["global_step"])
 
 
@@ -202,8 +208,10 @@ def _evaluate(study: StudyConfig, run: Run, state: RunState, kind: str) -> None:
         None,
     )
     if twin is not None:  # the same checkpoint was evaluated already: reuse its files
-        shutil.rmtree(out, ignore_errors=True)
-        shutil.copytree(eval_dir(study, run, twin), out)
+        from geosem.train.serialize import atomic_dir
+
+        with atomic_dir(out) as tmp:
+            shutil.copytree(eval_dir(study, run, twin), tmp, dirs_exist_ok=True)
     else:
         evaluate_checkpoint(
             ckpt, study.eval.split, RANSAC_MODES[study.eval.ransac], out, list(study.eval.overrides)
@@ -231,15 +239,21 @@ def stages(study: StudyConfig) -> list[str]:
 
 def execute(study: StudyConfig, run: Run) -> RunState:
     """Train, evaluate and diagnose one run; finished stages are skipped."""
+    from geosem.train.runlock import RunLock
+
     state = RunState(run, definition(study, run))
     state.save()
     if not state.done("train"):
         _train(run, state)
-    for kind in study.eval.checkpoints:
-        _evaluate(study, run, state, kind)
-    if study.diagnose.enabled:
-        for kind in study.diagnose.checkpoints:
-            _diagnose(study, run, state, kind)
+    # evaluation and diagnosis hold the run-dir lock as training does: a second study process on
+    # the same --out skips the run (RunDirLocked names the holder and what it is doing)
+    with RunLock(run.dir, doing="evaluating / diagnosing (geosem study)"):
+        state = RunState(run, definition(study, run))  # stages another process finished meanwhile
+        for kind in study.eval.checkpoints:
+            _evaluate(study, run, state, kind)
+        if study.diagnose.enabled:
+            for kind in study.diagnose.checkpoints:
+                _diagnose(study, run, state, kind)
     return state
 
 

@@ -7,6 +7,8 @@ of sample dicts (docs/contracts.md); :func:`make_loader` wraps it in a DataLoade
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from geosem.data.sample import TARGET_KINDS, collate
 
 DATASETS = {  # name -> (module, class)
@@ -43,6 +45,14 @@ def build_dataset(data_cfg, split: str, model_cfg=None, need_targets=None):
     if split not in SPLITS[data_cfg.dataset]:
         known = ", ".join(SPLITS[data_cfg.dataset])
         raise ValueError(f"unknown split '{split}' for {data_cfg.dataset}; known: {known}")
+    from geosem.data.synth.generate import incomplete_reason
+
+    unfinished = incomplete_reason(data_cfg.root)
+    if unfinished:  # never read the remains of an interrupted generation as a data set
+        from geosem.data.io import DataError
+
+        raise DataError(f"{unfinished}; regenerate it (geosem synth --preset <preset> --out "
+                        f"{Path(data_cfg.root).parent} --force, or geosem train with data.synth_preset set)")
     need = set(need_targets) if need_targets is not None else targets_from_model(model_cfg)
     unknown = need - set(TARGET_KINDS)
     if unknown:

@@ -1,8 +1,9 @@
 """``geosem check-data``: validate a dataset root before training and print a summary.
 
 Checks the layout, every label line, every image named by a sample (header, end marker and a
-cheap decode: 1/8-size for JPEG), offsets outside the tile and the target coverage; ``--dump``
-writes what the loader reads for every sample. Exits 1 when it finds errors.
+cheap decode: 1/8-size for JPEG), offsets outside the tile and the target coverage; ``--targets``
+reads every target file (truncated, NaN / Inf, out of range); ``--dump`` writes what the loader
+reads for every sample. Exits 1 when it finds errors.
 """
 
 from __future__ import annotations
@@ -43,6 +44,9 @@ def add_arguments(p) -> None:
                    help="write every sample as the loader reads it (CSV with a header row)")
     p.add_argument("--workers", type=int, default=min(8, os.cpu_count() or 1), help="image-check threads")
     p.add_argument("--no-decode", action="store_true", help="check headers and end markers only")
+    p.add_argument("--targets", action="store_true",
+                   help="also read every pseudo-target file of each split (truncated / unreadable files, "
+                        "NaN / Inf / out-of-range values), as the loader does")
 
 
 def _cities(s: str | None) -> list[str] | None:
@@ -135,13 +139,9 @@ def _check_offsets(metas, split: str, rep: Report) -> None:
     """A positive outside its tile is an error; a semi-positive (``#semi``) just past the edge
     is a warning (the released VIGOR labels have some, e.g. col 643 of 640)."""
     for m in metas:
-        if m is None:
-            continue
-        r, c = m.rowcol_native()
-        n = m.sat_native_px
-        if not (0 <= r < n and 0 <= c < n):
-            msg = (f"{split} {m.sample_id}: camera at (row {r:.1f}, col {c:.1f}) outside the {n}x{n} tile "
-                   f"{m.sat_rel}")
+        outside = m.outside_tile() if m is not None else None
+        if outside:
+            msg = f"{split} {outside}"
             if "#semi" in m.sample_id:
                 rep.warn("semi-positive offsets outside the tile", msg)
             else:
@@ -184,6 +184,31 @@ def _coverage(ds, metas) -> dict[str, tuple[int, int]]:
     return out
 
 
+def _check_targets(ds, metas, workers: int, rep: Report) -> None:
+    """Read every existing target file of the samples as the loader does (the same DataError:
+    truncated or unreadable, wrong tensors, NaN / Inf / out-of-range values)."""
+    from geosem.data import targets
+    from geosem.data.io import DataError
+
+    items = sorted({(kind, getattr(m, "grd_rel" if kind.startswith("grd") else "sat_rel"))
+                    for m in metas if m is not None for kind in targets.TARGET_KINDS})
+    items = [(k, r) for k, r in items if targets.target_path(ds.targets_dir, k, r).is_file()]
+    foreign = bool(ds.cfg.allow_foreign_targets)
+
+    def one(item):
+        kind, rel = item
+        try:
+            targets.read_target(ds.targets_dir, kind, rel, allow_foreign=foreign)
+        except (DataError, ValueError, OSError) as e:
+            return str(e)
+        return None
+
+    with ThreadPoolExecutor(max(1, workers)) as pool:
+        for err in pool.map(one, items):
+            if err:
+                rep.error("bad target files", err)
+
+
 def dump_rows(ds, metas) -> list[list]:
     rows = []
     for m in metas:
@@ -195,7 +220,8 @@ def dump_rows(ds, metas) -> list[list]:
     return rows
 
 
-def check(cfg, splits: list[str], workers: int, decode: bool, dump: str | None) -> Report:
+def check(cfg, splits: list[str], workers: int, decode: bool, dump: str | None,
+          read_targets: bool = False) -> Report:
     from geosem.data.build import build_dataset
     from geosem.data.io import DataError
 
@@ -214,6 +240,8 @@ def check(cfg, splits: list[str], workers: int, decode: bool, dump: str | None) 
         rep.counts[split] = Counter(m.city for m in metas if m is not None)
         _check_offsets(metas, split, rep)
         rep.coverage[split] = _coverage(ds, metas)
+        if read_targets:
+            _check_targets(ds, metas, workers, rep)
         for m in metas:
             if m is not None:
                 images[str(ds.root / m.grd_rel)] = "ground"
@@ -244,7 +272,7 @@ def run(args) -> int:
               file=sys.stderr)
         return 2
     splits = [args.split] if args.split else ALL_SPLITS[dataset]
-    rep = check(cfg, splits, args.workers, not args.no_decode, args.dump)
+    rep = check(cfg, splits, args.workers, not args.no_decode, args.dump, args.targets)
     rep.print()
     if args.dump:
         print(f"wrote {args.dump}")

@@ -16,8 +16,9 @@ unwarped (``tgt_grd_depth_valid`` as uint8; a soft-class map as float16 when tha
 Provenance and staleness: the metadata ``stamp`` records ``RESIZED_VERSION``, the input size,
 ``(bytes, mtime_ns)`` of the source image (when ``rgb`` is stored) and, per target kind, the
 target file's ``(bytes, mtime_ns)`` and ``config_hash``. On every read the stamp is compared with
-``os.stat`` of those files and with each kind's manifest hash; a file that differs in anything
-(or lacks a needed kind, or cannot be read) is never used: the sample is rebuilt from the
+``os.stat`` of those files and with each kind's manifest hash, and each array read with its
+SHA-256 in the metadata ``sha256`` (a flipped byte); a file that differs in anything (or lacks
+a needed kind, or cannot be read) is never used: the sample is rebuilt from the
 sources (which raises the usual missing / foreign-target errors) and the file rewritten
 atomically. Bump ``RESIZED_VERSION`` whenever the loader's decode or resize code changes its
 output.
@@ -36,7 +37,7 @@ from geosem.data import targets
 
 log = logging.getLogger(__name__)
 
-RESIZED_VERSION = "1"
+RESIZED_VERSION = "2"  # 2: content SHA-256 per array
 MODES = ("off", "targets", "all")  # off: no cache; targets: targets only; all: images and targets
 VIEW_KINDS = {"grd": ("grd_depth", "grd_sem"), "sat": ("sat_height", "sat_sem")}
 KIND_KEYS = {  # target kind -> the sample keys it produces
@@ -88,6 +89,16 @@ def compact(key: str, arr: np.ndarray) -> np.ndarray:
         if np.array_equal(half.astype(np.float32), arr):
             return half
     return arr
+
+
+def array_sha256(arr: np.ndarray) -> str:
+    """SHA-256 of an array's dtype, shape and bytes (the content checksum in a cached file's metadata)."""
+    import hashlib
+
+    a = np.ascontiguousarray(arr)
+    h = hashlib.sha256(f"{a.dtype.str}{a.shape}".encode())
+    h.update(a.tobytes())
+    return h.hexdigest()
 
 
 class ResizedCache:
@@ -147,9 +158,16 @@ class ResizedCache:
                 stamp = json.loads((f.metadata() or {}).get("stamp", "{}"))
                 if stamp.get("hw") != [int(hw[0]), int(hw[1])] or not self._fresh(stamp, image, kinds, rel):
                     return None
-                return {k: f.get_tensor(k) for k in keys}
+                got = {k: f.get_tensor(k) for k in keys}
+                sums = json.loads((f.metadata() or {}).get("sha256", "{}"))
         except Exception:  # missing, truncated or foreign file: rebuild it
             return None
+        bad = [k for k in keys if sums.get(k) != array_sha256(got[k])]
+        if bad:  # a flipped byte (or a file written before the checksums): rebuild it
+            log.warning("resized cache %s: content of %s does not match its SHA-256; rebuilding it", path,
+                        ", ".join(bad))
+            return None
+        return got
 
     def stamp(self, hw, rel: str, image: Path | None, kinds) -> dict:
         """The stamp of the current sources; take it *before* reading them, so a source that
@@ -170,7 +188,8 @@ class ResizedCache:
             return
         path = cache_path(self.cache_dir, view, hw, rel)
         data = {k: np.ascontiguousarray(compact(k, v)) for k, v in arrays.items()}
-        meta = {"stamp": json.dumps(stamp, sort_keys=True)}
+        meta = {"stamp": json.dumps(stamp, sort_keys=True),
+                "sha256": json.dumps({k: array_sha256(v) for k, v in data.items()}, sort_keys=True)}
         try:
             targets._atomic_write(path, lambda tmp: save_file(data, tmp, metadata=meta))
         except OSError as e:

@@ -50,6 +50,17 @@ class SampleMeta:
         rc = SatelliteCanvas(n, n, self.mpp_native).to_pixels(torch.tensor(self.xy_m, dtype=torch.float64))
         return float(rc[0]), float(rc[1])
 
+    def outside_tile(self) -> str | None:
+        """Why the camera is not on its tile (None when it is): the check of ``check-data`` and
+        of the loader. A semi-positive (``#semi``) may lie just past the edge (the released VIGOR
+        labels have some); callers treat it as a warning."""
+        r, c = self.rowcol_native()
+        n = self.sat_native_px
+        if 0 <= r < n and 0 <= c < n:
+            return None
+        return (f"{self.sample_id}: camera at (row {r:.1f}, col {c:.1f}) outside the {n}x{n} tile "
+                f"{self.sat_rel}")
+
 
 GRD_TARGET_DTYPES = {"tgt_grd_depth": torch.float32, "tgt_grd_depth_valid": torch.bool,
                      "tgt_grd_sem": torch.float32}
@@ -157,6 +168,10 @@ class CrossViewDataset(torch.utils.data.Dataset):
         """Sample ``i``: :meth:`prepare` (decode + resize, or the resized cache), then
         :meth:`augment` (roll / warp) and the tensors of docs/contracts.md."""
         m = self.describe(i)
+        outside = m.outside_tile()
+        if outside and "#semi" not in m.sample_id:  # check-data's rule: an error for a positive
+            raise DataError(f"{self.split} {outside} (a label offset outside the tile; check-data "
+                            f"reports it)")
         return self.to_sample(m, self.augment(m, self.prepare(m)))
 
     # ---- stages: prepare (decode, targets) -> augment -> to_sample ------------------------

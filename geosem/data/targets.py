@@ -230,13 +230,63 @@ def read_target(
     want_hash, want_prov, manifest = _expected(targets_dir, kind, expect_hash)
     if not path.is_file():
         raise FileNotFoundError(_missing_message(path, kind, image_relpath, manifest))
-    meta = _read_meta(path)
+    try:
+        meta = _read_meta(path)
+    except Exception as e:  # safetensors' SafetensorError / OSError: truncated or not safetensors
+        raise _unreadable(path, e) from None
     got_hash = meta.get("config_hash", "")
     if want_hash is not None and got_hash != want_hash and not allow_foreign:
         raise ValueError(_foreign_message(path, meta, want_hash, want_prov))
-    tensors = load_file(str(path))
-    _check_tensors(kind, tensors, str(path))
+    try:
+        tensors = load_file(str(path))
+    except Exception as e:
+        raise _unreadable(path, e) from None
+    from geosem.data.io import DataError
+
+    try:
+        _check_tensors(kind, tensors, str(path))
+    except ValueError as e:
+        raise DataError(str(e)) from None
+    check_values(kind, tensors, str(path))
     return tensors
+
+
+def _unreadable(path: Path, e: Exception):
+    from geosem.data.io import DataError
+
+    return DataError(f"{path}: unreadable target file, truncated or damaged ({type(e).__name__}: {e}); "
+                     f"regenerate it")
+
+
+# value ranges of each kind's tensors: (finite required, lower bound, upper bound)
+VALUE_RANGES: dict[str, dict[str, tuple[float, float]]] = {
+    "grd_depth": {"depth_m": (0.0, float("inf")), "valid": (0.0, 1.0), "scale": (0.0, float("inf"))},
+    "sat_height": {"height": (-float("inf"), float("inf")), "raw_percentiles": (-float("inf"), float("inf"))},
+    "grd_sem": {"probs": (0.0, 1.0)},
+    "sat_sem": {"probs": (0.0, 1.0)},
+}
+_PROB_TOL = 1e-3  # float16 rounding of a probability
+
+
+def check_values(kind: str, tensors: dict[str, np.ndarray], where: str) -> None:
+    """A DataError naming ``where`` for NaN / Inf or out-of-range values (vectorised: cheap next
+    to the read). Every pixel counts, invalid ones too: the loader multiplies depth by the mask,
+    and ``NaN * 0`` is NaN (the producers write 0 there)."""
+    from geosem.data.io import DataError
+
+    for name, (lo, hi) in VALUE_RANGES[kind].items():
+        arr = np.asarray(tensors[name], dtype=np.float32)
+        if arr.size == 0:
+            continue
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            raise DataError(f"{where}: tensor {name!r} has {int(bad.sum())} non-finite value(s) (NaN / Inf); "
+                            f"regenerate the target")
+        tol = _PROB_TOL if name == "probs" else 0.0
+        amin, amax = float(arr.min()), float(arr.max())
+        if amin < lo - tol or amax > hi + tol:
+            raise DataError(f"{where}: tensor {name!r} has values in [{amin:.4g}, {amax:.4g}], expected "
+                            f"[{lo:g}, {hi:g}]; regenerate the target")
 
 
 def read_target_provenance(targets_dir: str | os.PathLike, kind: str, image_relpath: str) -> Provenance:

@@ -8,7 +8,10 @@ A checkpoint is a folder ``<run>/checkpoints/step_<N>/`` holding
 - ``trainer.json``: data position (epoch, step within epoch), global step, scheduler state,
   bad-step counters, best validation figure, batch plan;
 - ``rng_rank<r>.{safetensors,json}``: python / numpy / torch / device RNG states of process r;
-- ``config.yaml``: the resolved config (compared on resume).
+- ``config.yaml``: the resolved config (compared on resume);
+- ``checksums.json``: the SHA-256 of every other file, written last; :func:`load_checkpoint`
+  (resume, eval) verifies it, so a flipped byte makes the folder damaged (skipped and set aside
+  by ``--resume auto``, refused by an explicit path) instead of silently loading.
 
 It is written into a hidden temporary folder named after this host and process (two writers
 never share one), every file fsynced, then renamed into place (``os.replace``), so a kill during
@@ -16,7 +19,11 @@ a save leaves the previous checkpoint intact and the partial one invisible; the 
 the run dir (which holds its lock, :mod:`geosem.train.runlock`) removes such leftovers.
 ``best/`` is a full copy (its own inodes: damage to a ``step_*`` file never reaches it) of the
 checkpoint chosen by validation; only the last ``keep_last`` ``step_*`` folders are kept, plus
-the ones passed as ``protect`` (the last good checkpoint).
+the ones passed as ``protect`` (the last good checkpoint) and the step ``trainer.json`` names as
+best until ``best/`` holds a verified copy of it. A kill inside the copy into ``best/`` is
+repaired by :func:`repair_best` (called on resume and before eval or the study pick "best"):
+``best/`` is checked against the newest ``trainer.json``'s ``best_step`` and re-copied from that
+step when missing, of another step or damaged.
 
 :func:`load_checkpoint` raises :class:`CheckpointError` naming the folder, the file and what
 is wrong with it; :func:`find_resumable` walks back from the newest checkpoint to the newest one
@@ -25,6 +32,7 @@ that loads, reporting the ones it skipped.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -36,10 +44,11 @@ from typing import Any
 import torch
 from safetensors.torch import load_file
 
-from geosem.train.serialize import fsync_dir, join_state, save_state, write_json, write_tensors
+from geosem.train.serialize import fsync_dir, join_state, replace_dir, save_state, write_json, write_tensors
 
 STEP_RE = re.compile(r"^step_(\d{8})$")
 SHARED_FILES = ("model.safetensors", "optimizer.json", "optimizer.safetensors", "config.yaml", "trainer.json")
+CHECKSUMS = "checksums.json"
 
 
 class CheckpointError(ValueError):
@@ -114,11 +123,15 @@ class CheckpointWriter:
         write_json(tmp / "trainer.json", trainer)  # written last
 
     def _commit(self, tmp: Path, final: Path, protect: tuple[Path, ...] = ()) -> None:
+        write_checksums(tmp)  # last: covers every rank's files
         fsync_dir(tmp)
         _replace_dir(tmp, final, self.tag)
         fsync_dir(self.root)
         if self.keep_last > 0:
             keep = {Path(p).name for p in protect if p}
+            best_step = best_step_of(final)
+            if best_step >= 0 and best_problem(self.root, best_step, deep=False) is not None:
+                keep.add(step_dir(self.root, best_step).name)  # until best/ holds a copy of it
             for stale in list_checkpoints(self.root)[:-self.keep_last]:
                 if stale.name not in keep:
                     shutil.rmtree(stale, ignore_errors=True)
@@ -129,16 +142,9 @@ class CheckpointWriter:
         A copy, not hard links: ``best/`` must not share an inode with a folder that rotates or
         that a later fault could truncate.
         """
-        best = self.root / "best"
         if not self.acc.is_main_process:
-            return best
-        tmp = self.root / f".best.tmp-{self.tag}"
-        shutil.rmtree(tmp, ignore_errors=True)
-        shutil.copytree(ckpt, tmp, copy_function=_copy_synced)
-        fsync_dir(tmp)
-        _replace_dir(tmp, best, self.tag)
-        fsync_dir(self.root)
-        return best
+            return self.root / "best"
+        return copy_to_best(self.root, Path(ckpt), self.tag)
 
     def clean_leftovers(self) -> list[str]:
         """Remove the temporary folders of interrupted saves (call while holding the run-dir lock);
@@ -162,6 +168,181 @@ class CheckpointWriter:
         return done
 
 
+def copy_to_best(root: Path, ckpt: Path, tag: str) -> Path:
+    """Copy the checkpoint ``ckpt`` into ``<root>/best`` (temporary folder, fsync, rename)."""
+    best = root / "best"
+    tmp = root / f".best.tmp-{tag}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(ckpt, tmp, copy_function=_copy_synced)
+    fsync_dir(tmp)
+    _replace_dir(tmp, best, tag)
+    fsync_dir(root)
+    return best
+
+
+# ---- content checksums ---------------------------------------------------------------------------
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_checksums(folder: Path) -> Path:
+    """``<folder>/checksums.json``: ``{"sha256": {file name: hex digest}}`` of every other file."""
+    files = sorted(p.name for p in Path(folder).iterdir() if p.is_file() and p.name != CHECKSUMS)
+    path = Path(folder) / CHECKSUMS
+    write_json(path, {"format": "geosem-checksums-1", "sha256": {n: sha256_file(folder / n) for n in files}})
+    return path
+
+
+def read_checksums(folder: Path) -> dict[str, str] | None:
+    """The recorded digests of ``folder`` (None for a checkpoint written before checksums)."""
+    path = Path(folder) / CHECKSUMS
+    if not path.is_file():
+        return None
+    data = _read_json(path)
+    if not isinstance(data, dict) or not isinstance(data.get("sha256"), dict):
+        raise CheckpointError(f"{path}: not a checksum list (expected {{\"sha256\": {{file: digest}}}})")
+    return {str(k): str(v) for k, v in data["sha256"].items()}
+
+
+def checksum_problems(folder: Path) -> list[str]:
+    """The files of ``folder`` whose content differs from ``checksums.json`` (or are missing)."""
+    try:
+        want = read_checksums(folder)
+    except CheckpointError as e:
+        return [str(e)]
+    if want is None:
+        return []
+    bad = []
+    for name, digest in want.items():
+        f = Path(folder) / name
+        if not f.is_file():
+            bad.append(f"{name} missing")
+        elif sha256_file(f) != digest:
+            bad.append(f"{name} differs from its recorded SHA-256")
+    return bad
+
+
+def verify_checksums(folder: Path) -> None:
+    """CheckpointError naming every damaged file of ``folder``."""
+    bad = checksum_problems(folder)
+    if bad:
+        raise CheckpointError(f"{folder}: damaged checkpoint (content checksum): {'; '.join(bad)}")
+
+
+# ---- best/ against trainer.json ------------------------------------------------------------------
+def best_step_of(ckpt: Path) -> int:
+    try:
+        return int(json.loads((Path(ckpt) / "trainer.json").read_text()).get("best_step", -1))
+    except (OSError, ValueError, TypeError, AttributeError):
+        return -1
+
+
+def recorded_best_step(run_dir: Path) -> tuple[int, Path | None]:
+    """``(best_step, checkpoint)`` from the newest ``step_*`` with a readable ``trainer.json``
+    (``(-1, None)`` when none; -1 also when the run never validated)."""
+    for ck in reversed(list_checkpoints(Path(run_dir) / "checkpoints")):
+        try:
+            trainer = json.loads((ck / "trainer.json").read_text())
+            return int(trainer.get("best_step", -1)), ck
+        except (OSError, ValueError, TypeError, AttributeError):
+            continue
+    return -1, None
+
+
+def best_problem(root: Path, step: int, deep: bool = True) -> str | None:
+    """Why ``<root>/best`` is not a faithful copy of ``step_<step>`` (None when it is).
+
+    ``deep``: also re-hash its files against its ``checksums.json``."""
+    best = Path(root) / "best"
+    if not (best / "trainer.json").is_file():
+        return "is missing" if not best.exists() else "is incomplete (no trainer.json)"
+    try:
+        got = int(json.loads((best / "trainer.json").read_text())["global_step"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return "has an unreadable trainer.json"
+    if got != step:
+        return f"holds step {got}"
+    src = step_dir(root, step)
+    try:
+        mine, theirs = read_checksums(best), read_checksums(src) if src.is_dir() else None
+    except CheckpointError as e:
+        return f"has a damaged checksum list ({e})"
+    if mine is not None and theirs is not None and mine != theirs:
+        return f"differs from {src.name}"
+    if deep:
+        bad = checksum_problems(best)
+        if bad:
+            return f"is damaged ({'; '.join(bad)})"
+    return None
+
+
+def repair_best(run_dir: Path, best_step: int | None = None) -> str | None:
+    """Make ``<run>/checkpoints/best`` a verified copy of the step ``trainer.json`` names as best
+    (``best_step``: that step; default the newest ``trainer.json``'s). Returns what was done
+    (None: nothing to do). Call it holding the run-dir lock. A damaged ``best/`` is set aside as
+    ``.best.damaged-<host>-<pid>``. CheckpointError when the step is gone or damaged too."""
+    root = Path(run_dir) / "checkpoints"
+    if best_step is None:
+        best_step = recorded_best_step(run_dir)[0]
+    if best_step < 0:
+        return None
+    why = best_problem(root, best_step)
+    if why is None:
+        return None
+    src = step_dir(root, best_step)
+    if not (src / "trainer.json").is_file():
+        raise CheckpointError(f"{root / 'best'} {why}, but trainer.json names step {best_step} as best and "
+                              f"{src.name} is gone; evaluate a step_<N> folder explicitly")
+    verify_checksums(src)
+    best = root / "best"
+    if best.exists() and why.startswith("is damaged"):
+        os.replace(best, root / f".best.damaged-{process_tag()}")
+    copy_to_best(root, src, process_tag())
+    return f"{best} {why}; re-copied it from {src.name} (the best step in trainer.json)"
+
+
+def best_for_reading(run_dir: Path, log=None) -> Path | None:
+    """The folder holding the run's best checkpoint, verified (None: the run never validated).
+
+    ``best/`` after :func:`repair_best` when the run dir can be locked (or this process holds
+    its lock); while another process trains it (or it is read-only), ``step_<best_step>`` itself
+    when ``best/`` is not a faithful copy of it. CheckpointError when neither holds it."""
+    from geosem.train.runlock import RunDirLocked, RunLock, holds_lock
+
+    run_dir = Path(run_dir)
+    root = run_dir / "checkpoints"
+    step, _ = recorded_best_step(run_dir)
+    if step < 0:
+        return None
+    lock = None
+    try:
+        if not holds_lock(run_dir):
+            lock = RunLock(run_dir).acquire()
+        done = repair_best(run_dir, step)
+        if done and log is not None:
+            log.warning("%s", done)
+        return root / "best"
+    except (RunDirLocked, PermissionError) as e:  # another process trains it, or read-only
+        why = best_problem(root, step)
+        if why is None:
+            return root / "best"
+        src = step_dir(root, step)
+        if not (src / "trainer.json").is_file():
+            raise CheckpointError(f"{root / 'best'} {why} and {src.name} (the best step in trainer.json) is "
+                                  f"gone; cannot repair it now ({e})") from None
+        if log is not None:
+            log.warning("%s %s; reading %s (the best step in trainer.json) instead (%s)", root / "best", why,
+                        src, e)
+        return src
+    finally:
+        if lock is not None:
+            lock.release()
+
+
 def _shared_tag(accelerator) -> str:
     """The main process's :func:`process_tag`, on every process (they write into one folder)."""
     tag = process_tag()
@@ -174,14 +355,7 @@ def _shared_tag(accelerator) -> str:
 
 def _replace_dir(tmp: Path, final: Path, tag: str) -> None:
     """Rename ``tmp`` to ``final``; an existing ``final`` is moved aside first and then removed."""
-    if not final.exists():
-        os.replace(tmp, final)
-        return
-    old = final.with_name(f".{final.name}.old-{tag}")
-    shutil.rmtree(old, ignore_errors=True)
-    os.replace(final, old)
-    os.replace(tmp, final)
-    shutil.rmtree(old, ignore_errors=True)
+    replace_dir(tmp, final, tag)
 
 
 def _copy_synced(src: str, dst: str) -> None:
@@ -233,6 +407,7 @@ def load_checkpoint(path: Path, rank: int = 0) -> dict[str, Any]:
     if missing:
         raise CheckpointError(f"{path} is not a complete checkpoint: missing {', '.join(missing)} "
                               f"(expected a <run>/checkpoints/step_<N> folder written by geosem train)")
+    verify_checksums(path)
     try:
         out = {"path": path, "model": read_tensors(path / "model.safetensors"),
                "trainer": _read_json(path / "trainer.json"),

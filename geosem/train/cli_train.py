@@ -102,6 +102,17 @@ def _set_aside_newer(run_dir: Path, ckpt: Path | None) -> list[tuple[str, str]]:
     return moved
 
 
+def _repair_best(run_dir: Path, ckpt: Path) -> str | None:
+    """``best/`` made a verified copy of the best step the resumed ``trainer.json`` names
+    (a kill inside the copy left it missing or stale); what was done, or why it could not be."""
+    from geosem.train.checkpoint import CheckpointError, best_step_of, repair_best
+
+    try:
+        return repair_best(run_dir, best_step_of(ckpt))
+    except CheckpointError as e:
+        return f"the best checkpoint could not be restored: {e}"
+
+
 def _check_resumed_config(ckpt: Path, cfg, extend: bool) -> list[str]:
     from geosem.train.checkpoint import CheckpointError
     from geosem.train.state import check_resume_config
@@ -164,16 +175,21 @@ def ensure_synthetic(cfg) -> None:
     preset, root = cfg.data.synth_preset, Path(cfg.data.root)
     if not preset or cfg.data.dataset == "toy":
         return
-    if root.exists():
+    from devices import dist_env
+    from geosem.data.synth.generate import incomplete_reason
+
+    unfinished = incomplete_reason(root) if root.exists() else None  # an interrupted generation
+    if root.exists() and unfinished is None:
         _check_synth_seed(cfg, root)
         _ensure_teacher_like(cfg)
         return
-    check_data_root(cfg)
-    from devices import dist_env
-
+    check_data_root(cfg)  # a missing root outside ./data_cache/ is refused, never generated
     if not dist_env().is_main:
-        raise FileNotFoundError(f"data.root {root} does not exist; generate it first "
-                                f"(geosem synth --preset {preset}) before a multi-process launch")
+        why = unfinished or f"data.root {root} does not exist"
+        raise FileNotFoundError(f"{why}; generate it first (geosem synth --preset {preset} --out "
+                                f"{root.parent}) before a multi-process launch")
+    if unfinished:
+        print(f"{unfinished}; regenerating it", file=sys.stderr)
     try:
         from geosem.data.synth import generate
     except ImportError as e:
@@ -251,6 +267,7 @@ def _train_locked(cfg, run_dir: Path, resume, stop_at_step: int, extend: bool, l
     extended = _check_resumed_config(ckpt, cfg, extend) if ckpt is not None else []
     check_writable(run_dir)
     moved = _set_aside_newer(run_dir, ckpt) if skipped and lock is not None else []
+    best_note = _repair_best(run_dir, ckpt) if ckpt is not None and lock is not None else None
     if is_main:
         save_resolved(cfg, run_dir)
         write_environment(run_dir, str(cfg.run.device))
@@ -263,6 +280,8 @@ def _train_locked(cfg, run_dir: Path, resume, stop_at_step: int, extend: bool, l
         LOG.warning("--resume auto: skipped a damaged checkpoint: %s", why)
     for old, new in moved:
         LOG.warning("moved the damaged %s aside to %s (kept for inspection, out of the rotation)", old, new)
+    if best_note:
+        LOG.warning("%s", best_note)
     for change in extended:
         LOG.warning("--extend: the run goes on past its planned end: %s", change)
     if resume == "auto" and ckpt is None:

@@ -166,12 +166,15 @@ def predict_split(model, loader, accelerator, ransac: bool, seed: int, max_batch
 def resolve_checkpoint(path: str | Path) -> Path:
     """The checkpoint folder ``path`` names: a checkpoint (has ``model.safetensors``), a run
     directory or its ``checkpoints/`` folder (-> ``best/``, else the latest ``step_<N>``)."""
-    from geosem.train.checkpoint import list_checkpoints
+    from geosem.train.checkpoint import best_for_reading, list_checkpoints
 
     path = Path(path)
     if (path / "model.safetensors").is_file():
         return path
     root = path if path.name == "checkpoints" else path / "checkpoints"
+    best = best_for_reading(root.parent, logging.getLogger("geosem.train")) if root.is_dir() else None
+    if best is not None:  # verified against trainer.json's best step (re-copied after a kill)
+        return best
     if (root / "best" / "model.safetensors").is_file():
         return root / "best"
     found = list_checkpoints(root)
@@ -324,6 +327,7 @@ def run_evaluation(ckpt: str | Path, split: str = "test", modes: tuple[str, ...]
     """
     from geosem.train import build
     from geosem.train.metrics import markdown_table, strict_json
+    from geosem.train.serialize import atomic_dir
 
     log = log or logging.getLogger("geosem.train")
     ckpt = resolve_checkpoint(ckpt)
@@ -347,17 +351,19 @@ def run_evaluation(ckpt: str | Path, split: str = "test", modes: tuple[str, ...]
             raise RuntimeError(f"evaluation produced {len(rows)} rows for {len(dataset)} samples")
         results[mode] = evaluate_rows(rows, kitti)
     figures: list[Path] = []
-    if acc.is_main_process:
-        for mode, rows in rows_by_mode.items():
-            write_predictions(out / mode / "predictions.csv", rows)
-            (out / mode / "metrics.json").write_text(strict_json(results[mode]))
-        if collector is not None:
-            figures = write_figures(out, rows_by_mode, collector.samples, kitti)
-        meta = {"checkpoint": str(ckpt), "split": name, "split_arg": split, "dataset": cfg.data.dataset,
-                "device": str(acc.device)}
-        (out / "metrics.json").write_text(strict_json({**results, "meta": meta}))
-        md = markdown_table({f"{checkpoint_label(ckpt)} {name} ({m})": v for m, v in results.items()})
-        (out / "metrics.md").write_text(md + figure_links(out, figures))
+    if acc.is_main_process:  # into a temporary folder renamed into place: never half written
+        with atomic_dir(out) as dest:
+            for mode, rows in rows_by_mode.items():
+                write_predictions(dest / mode / "predictions.csv", rows)
+                (dest / mode / "metrics.json").write_text(strict_json(results[mode]))
+            if collector is not None:
+                figures = write_figures(dest, rows_by_mode, collector.samples, kitti)
+            meta = {"checkpoint": str(ckpt), "split": name, "split_arg": split, "dataset": cfg.data.dataset,
+                    "device": str(acc.device)}
+            md = markdown_table({f"{checkpoint_label(ckpt)} {name} ({m})": v for m, v in results.items()})
+            (dest / "metrics.md").write_text(md + figure_links(dest, figures))
+            (dest / "metrics.json").write_text(strict_json({**results, "meta": meta}))  # last
+        figures = [out / p.relative_to(dest) for p in figures]
     acc.wait_for_everyone()
     return EvalOutcome(results, out, name, ckpt, figures)
 
@@ -416,13 +422,14 @@ def load_eval_model(ckpt: str | Path, overrides: list[str] | None = None, log=No
     bound ``run.device`` (:func:`geosem.train.build.bind_run_device`), ready for :func:`map_split`.
     ``ckpt`` may be a run directory (:func:`resolve_checkpoint`)."""
     from geosem.train import build
-    from geosem.train.checkpoint import load_model_weights, read_tensors
+    from geosem.train.checkpoint import load_model_weights, read_tensors, verify_checksums
 
     ckpt = resolve_checkpoint(ckpt)
     cfg = load_eval_config(ckpt, overrides or [])
     dev = build.bind_run_device(cfg, log)
     acc = build.make_accelerator(dev, mixed_precision="no")
     model = build.build_model(cfg)
+    verify_checksums(ckpt)  # a flipped byte is a damaged checkpoint, not a silent evaluation
     weights = ckpt / "model.safetensors"
     load_model_weights(model, read_tensors(weights), str(weights))
     model.to(acc.device)

@@ -13,8 +13,9 @@ import time
 
 from tqdm.contrib.logging import logging_redirect_tqdm
 
+from geosem.exits import shutdown_loader_iter
 from geosem.train.build import seed_train_loader
-from geosem.train.loop import STOP_CODES, Trainer
+from geosem.train.loop import STOP_CODES, BadStepLimit, Trainer
 from geosem.train.runlog import LOG
 
 
@@ -112,7 +113,7 @@ def _run_epochs(tr: Trainer, bar) -> int:
         tr.train_set.set_epoch(s.epoch)
         tr.loader.sampler.set_epoch(s.epoch, s.step_in_epoch)
         seed_train_loader(tr.loader, tr.cfg.run.seed, tr.acc.process_index, s.epoch)
-        it = iter(tr.loader)
+        it = tr._train_iter = iter(tr.loader)  # fit() ends its workers on every exit path
         end = False
         while not end and s.global_step < tr.total_steps:
             terms, bad, stop, data_s, compute_s = tr._step(it)
@@ -134,7 +135,7 @@ def _run_epochs(tr: Trainer, bar) -> int:
             if tr.stop_at_step and s.global_step >= tr.stop_at_step:
                 tr.save()
                 return 0
-        del it
+        it = tr._train_iter = None  # ends this epoch's workers (as `del it` did)
     if tr.state.last_checkpoint.rsplit("_", 1)[-1] != f"{s.global_step:08d}":
         tr.save()
     return 0
@@ -147,19 +148,33 @@ def _stop(tr: Trainer, signum: int) -> int:
     return STOP_CODES.get(signum, 1)
 
 
+def _check_some_step_counted(tr: Trainer, ran: int, bad: int) -> None:
+    """A run whose every step was skipped as non-finite learned nothing: BadStepLimit (exit 1),
+    not a success (label offsets outside the tile did exactly that)."""
+    if ran > 0 and bad == ran:
+        raise BadStepLimit(f"every one of the {ran} steps of this run was skipped (non-finite loss or "
+                           f"gradient; train.max_bad_steps={tr.cfg.train.max_bad_steps} was never reached): "
+                           f"nothing was learned; check the data (geosem check-data --targets) and the "
+                           f"learning rate")
+
+
 def fit(tr: Trainer) -> int:
     if tr.acc.is_main_process:
         faulthandler.enable(open(tr.run_dir / "faults.log", "a"))  # noqa: SIM115 (lives as long as the run)
     old = tr._install_signals()
     bar = _progress(tr)
+    first_step, first_bad = tr.state.global_step, tr.state.bad_total
     try:
         with logging_redirect_tqdm(loggers=[LOG]):  # log lines print above the bar, not inside it
             code = _run_epochs(tr, bar)
+        _check_some_step_counted(tr, tr.state.global_step - first_step, tr.state.bad_total - first_bad)
     except Exception as e:
         LOG.error("training failed at step %d (epoch %d): %s: %s; last checkpoint: %s", tr.state.global_step,
                   tr.state.epoch, type(e).__name__, e, tr.state.last_checkpoint or "none")
         raise
     finally:
+        shutdown_loader_iter(getattr(tr, "_train_iter", None))  # an error must not leave workers alive
+        tr._train_iter = None
         if bar is not None:
             bar.close()
         tr.tb.close()

@@ -41,8 +41,9 @@ def _holder(fd: int) -> dict:
 def describe(holder: dict) -> str:
     if not holder:
         return "an unknown process"
+    doing = f", {holder['doing']}" if holder.get("doing") else ""
     return (f"pid {holder.get('pid', '?')} on host {holder.get('host', '?')} "
-            f"(since {holder.get('started', '?')})")
+            f"(since {holder.get('started', '?')}{doing})")
 
 
 class RunLock:
@@ -52,8 +53,9 @@ class RunLock:
     when the last holder released it cleanly).
     """
 
-    def __init__(self, run_dir: Path):
+    def __init__(self, run_dir: Path, doing: str = ""):
         self.path = Path(run_dir) / LOCK_NAME
+        self.doing = doing  # what the holder does, named to a refused second process
         self.fd: int | None = None
         self.stale: dict = {}
 
@@ -82,6 +84,8 @@ class RunLock:
         self.stale = holder
         record = {"pid": os.getpid(), "host": socket.gethostname(),
                   "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+        if self.doing:
+            record["doing"] = self.doing
         os.ftruncate(fd, 0)
         os.lseek(fd, 0, os.SEEK_SET)
         os.write(fd, (json.dumps(record) + "\n").encode())
@@ -108,3 +112,12 @@ class RunLock:
 
     def __exit__(self, *exc) -> None:
         self.release()
+
+
+def holds_lock(run_dir: Path) -> bool:
+    """Does this process hold the lock of ``run_dir``?"""
+    try:
+        st = os.stat(Path(run_dir) / LOCK_NAME)
+    except OSError:
+        return False
+    return (st.st_dev, st.st_ino) in _HELD

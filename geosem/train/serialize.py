@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -111,3 +113,43 @@ def fsync_dir(path: Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+def replace_dir(tmp: Path, final: Path, tag: str) -> None:
+    """Rename the folder ``tmp`` to ``final``; an existing ``final`` is moved aside to
+    ``.<name>.old-<tag>`` first and then removed (a kill in between leaves ``final`` absent,
+    never half written)."""
+    import shutil
+
+    if not final.exists():
+        os.replace(tmp, final)
+        return
+    old = final.with_name(f".{final.name}.old-{tag}")
+    shutil.rmtree(old, ignore_errors=True)
+    os.replace(final, old)
+    os.replace(tmp, final)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+@contextmanager
+def atomic_dir(final: Path) -> Iterator[Path]:
+    """``with atomic_dir(out) as tmp:`` write a folder's files into ``tmp`` (a hidden sibling
+    named after this host and process); on success ``tmp`` replaces ``out`` by renames, on an
+    error it is removed. A reader therefore sees the old folder, or the new one complete."""
+    import shutil
+    import socket
+
+    final = Path(final)
+    tag = f"{socket.gethostname()}-{os.getpid()}"
+    tmp = final.with_name(f".{final.name}.tmp-{tag}")
+    final.parent.mkdir(parents=True, exist_ok=True)
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    fsync_dir(tmp)
+    replace_dir(tmp, final, tag)
+    fsync_dir(final.parent)

@@ -28,17 +28,57 @@ class SynthOutputError(ValueError):
     """The output folder cannot be written (it holds data this generator did not make)."""
 
 
+def _check_ours(root: Path) -> None:
+    """Refuse to replace a non-empty data-set folder this generator did not make (no marker)."""
+    if root.exists() and any(root.iterdir()) and not (root / MARKER).is_file():
+        raise SynthOutputError(f"{root} exists and was not written by `geosem synth`; choose another --out")
+
+
 def _fresh_root(root: Path) -> None:
-    """Empty a data-set folder this generator made before (marker file); refuse foreign ones."""
-    marker = root / MARKER
-    if root.exists() and any(root.iterdir()):
-        if not marker.is_file():
-            raise SynthOutputError(
-                f"{root} exists and was not written by `geosem synth`; choose another --out"
-            )
-        shutil.rmtree(root)
+    """An empty data-set folder with the generator's marker file."""
     root.mkdir(parents=True, exist_ok=True)
-    marker.write_text("written by geosem synth; regenerating deletes this folder\n", encoding="utf-8")
+    note = "written by geosem synth; regenerating deletes this folder\n"
+    (root / MARKER).write_text(note, encoding="utf-8")
+
+
+def _remove_leftovers(out: Path) -> None:
+    """Temporary folders of generations into ``out`` whose process is gone (killed)."""
+    import os
+    import socket
+
+    for p in out.glob(".synth.tmp-*"):
+        host, _, pid = p.name[len(".synth.tmp-"):].rpartition("-")
+        alive = False
+        if host == socket.gethostname() and pid.isdigit():
+            try:
+                os.kill(int(pid), 0)
+                alive = True
+            except ProcessLookupError:
+                pass
+            except PermissionError:
+                alive = True
+        if not alive:
+            shutil.rmtree(p, ignore_errors=True)
+
+
+def incomplete_reason(root: str | Path) -> str | None:
+    """Why the data-set folder ``root`` (``<out>/VIGOR`` or ``<out>/KITTI``) is not a finished
+    generation (None: finished, or not made by this generator).
+
+    A folder with the generator's marker but no ``<out>/synth_info.json`` listing its data set
+    is the remains of an interrupted generation (``synth_info.json`` is written last)."""
+    root = Path(root)
+    if not (root / MARKER).is_file():
+        return None
+    info = existing_info(root.parent)
+    name = next((k for k, v in ROOTS.items() if v == root.name), None)
+    if info is None:
+        return f"{root} is an incomplete synthetic generation (no {root.parent / INFO}, written last: " \
+               f"the generation was interrupted)"
+    if name is not None and name not in info.get("datasets", []):
+        return f"{root} is not part of the finished generation in {root.parent / INFO} (its data sets: " \
+               f"{', '.join(info.get('datasets', []))}): the generation that made it was interrupted"
+    return None
 
 
 def existing_info(out: str | Path) -> dict | None:
@@ -67,8 +107,11 @@ def generate(
     """Write the synthetic data sets of ``preset`` under ``out`` (``VIGOR/``, ``KITTI/``).
 
     Deterministic from ``seed``. When ``out`` already holds this preset, seed, version and
-    data sets it is left alone (``force`` regenerates). ``synth_info.json`` is written last, so
-    an interrupted run is redone. Returns the info dict.
+    data sets it is left alone (``force`` regenerates). Everything is written into a temporary
+    folder ``<out>/.synth.tmp-<host>-<pid>`` and renamed into place; ``synth_info.json``, the
+    completion mark, is removed first and written last, so a kill at any moment leaves either
+    the previous complete set or folders without the mark, which are regenerated
+    (:func:`incomplete_reason`) and never read as complete. Returns the info dict.
     """
     from tqdm import tqdm
 
@@ -81,20 +124,39 @@ def generate(
         info = existing_info(out)
         info["skipped"] = True
         return info
+    import os
+    import socket
+
+    from geosem.train.serialize import fsync_dir, replace_dir
+
     out.mkdir(parents=True, exist_ok=True)
-    (out / INFO).unlink(missing_ok=True)
     for name in sets:
-        _fresh_root(out / ROOTS[name])
+        _check_ours(out / ROOTS[name])
+    _remove_leftovers(out)
+    tag = f"{socket.gethostname()}-{os.getpid()}"
+    tmp = out / f".synth.tmp-{tag}"  # everything is written here, then renamed into place
+    shutil.rmtree(tmp, ignore_errors=True)
+    for name in sets:
+        _fresh_root(tmp / ROOTS[name])
     total = (vigor.n_items(p) if "vigor" in sets else 0) + (kitti.n_items(p) if "kitti" in sets else 0)
     t0 = time.time()
     info = {"preset": preset, "seed": int(seed), "version": SYNTH_VERSION, "datasets": list(sets)}
     with tqdm(total=total, desc=f"synth {preset}", unit="img", disable=None if progress else True) as bar:
         if "vigor" in sets:
-            info["vigor"] = vigor.write_vigor(out, p, seed, bar)
+            info["vigor"] = vigor.write_vigor(tmp, p, seed, bar)
         if "kitti" in sets:
-            info["kitti"] = kitti.write_kitti(out, p, seed, bar)
+            info["kitti"] = kitti.write_kitti(tmp, p, seed, bar)
     info["seconds"] = round(time.time() - t0, 2)
-    (out / INFO).write_text(json.dumps(info, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    (out / INFO).unlink(missing_ok=True)  # the completion mark goes before the folders change ...
+    fsync_dir(out)
+    for name in sets:
+        replace_dir(tmp / ROOTS[name], out / ROOTS[name], tag)
+    shutil.rmtree(tmp, ignore_errors=True)
+    fsync_dir(out)
+    info_tmp = out / f".{INFO}.tmp-{tag}"  # ... and comes back last, itself atomically
+    info_tmp.write_text(json.dumps(info, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    os.replace(info_tmp, out / INFO)
+    fsync_dir(out)
     info["skipped"] = False
     return info
 
