@@ -83,6 +83,12 @@ def main(argv: list[str] | None = None) -> int:
     if not args.command:
         parser.print_help()
         return 2
+    if extra and isinstance(getattr(args, "overrides", None), list):
+        # argparse takes one run of positionals: `k=v --flag k2=v2` leaves k2=v2 over; they are
+        # overrides too, in the order given
+        more = [a for a in extra if "=" in a and not a.startswith("-")]
+        args.overrides += more
+        extra = [a for a in extra if a not in more]
     if extra:  # reported by the subcommand's parser, with the subcommand's usage
         parsers[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
     code = 1  # an exception escaping the command: Python prints it and exits 1

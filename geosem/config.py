@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, ValidationError
 
 from geosem.data.config import DataConfig
@@ -35,6 +35,9 @@ class RunConfig:
     seed: int = 0  # seeds python, numpy, torch and the device RNGs
     device: str = "auto"  # auto | npu | cuda | cpu (with an index: npu:3)
     deterministic: bool = False  # deterministic kernels; also exports HCCL_DETERMINISTIC=true
+    # process-group timeout (s) of a multi-process run: a collective waiting longer on a hung peer
+    # raises on every rank that waits (docs/reliability.md); 0: 300 s on CPU (gloo), 1800 s on cuda / npu
+    dist_timeout_s: float = 0.0
 
 
 @dataclass
@@ -157,6 +160,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
         cfg = _merge(cfg, OmegaConf.from_dotlist([item]), f"override '{item}'")
     OmegaConf.resolve(cfg)
     check_choices(cfg)
+    check_values(cfg)
     OmegaConf.set_readonly(cfg, True)
     return cfg
 
@@ -210,6 +214,27 @@ def check_choices(cfg: DictConfig) -> None:
             continue
         if str(value) not in valid:
             raise ConfigError(f"{key}={value!r} is not a valid value; known: {', '.join(map(str, valid))}")
+
+
+_SIZES = ("data.grd_size", "data.sat_size")  # [H, W] in pixels
+_NON_NEGATIVE = {"train.max_steps": "0: train by train.epochs", "train.epochs": "the number of epochs",
+                 "run.dist_timeout_s": "0: the default of the device"}
+
+
+def check_values(cfg: DictConfig) -> None:
+    """A ConfigError for values no run can use, before anything is written: an image size that is
+    not two positive integers (``data.grd_size=[32]``, ``[0,0]``), a negative step / epoch count."""
+    for key in _SIZES:
+        value = OmegaConf.select(cfg, key, default=None)
+        if value is None:
+            continue
+        vals = list(value) if isinstance(value, ListConfig) else [value]
+        if len(vals) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in vals):
+            raise ConfigError(f"{key}={vals}: expected [H, W], two positive integers (pixels)")
+    for key, meaning in _NON_NEGATIVE.items():
+        value = OmegaConf.select(cfg, key, default=None)
+        if value is not None and value < 0:
+            raise ConfigError(f"{key}={value}: expected a number >= 0 ({meaning})")
 
 
 def print_config(cfg: DictConfig) -> None:

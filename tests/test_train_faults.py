@@ -13,7 +13,7 @@ import socket
 import pytest
 from _train_toy import ROOT, make_trainer
 
-from geosem.train.checkpoint import CheckpointError, find_resumable, load_checkpoint
+from geosem.train.checkpoint import CheckpointError, find_resumable, load_checkpoint, write_checksums
 from geosem.train.fit import fit
 from geosem.train.loop import BadStepLimit, better_validation
 from geosem.train.runlock import RunDirLocked, RunLock
@@ -177,6 +177,7 @@ def test_missing_rng_state_is_refused_when_deterministic_and_warned_otherwise(tm
         make_trainer(run, *TOY, "train.max_steps=3", resume=latest)
     cfg = latest / "config.yaml"
     cfg.write_text(cfg.read_text().replace("deterministic: true", "deterministic: false"))
+    write_checksums(latest)  # an edited checkpoint, sealed again (else its changed config.yaml is damage)
     tr = make_trainer(run, *TOY, "train.max_steps=3", "run.deterministic=false", resume=latest)
     assert tr.state.global_step == 3
     assert "has no RNG state (rng_rank*.json / .safetensors): continuing with fresh RNG streams" in (

@@ -103,6 +103,20 @@ def imdecode_checked(buf: np.ndarray, flag: int, fmt: str, path) -> np.ndarray:
     return img
 
 
+def read_text(path: Path, what: str) -> str:
+    """A UTF-8 text file; a DataError naming the file (and the first bad byte) when it is not."""
+    try:
+        return Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise DataError(f"{path}: {what} not found") from None
+    except UnicodeDecodeError as e:
+        line = e.object[: e.start].count(b"\n") + 1
+        raise DataError(f"{path}:{line}: {what} is not UTF-8 text (byte 0x{e.object[e.start]:02x} at offset "
+                        f"{e.start}); expected a plain text file") from None
+    except OSError as e:
+        raise DataError(f"{path}: cannot read the {what} ({e.strerror or e})") from None
+
+
 def parse_lines(path: Path, parse, what: str, bad_lines: list[str] | None = None) -> list:
     """``parse(line, path, lineno)`` for every non-blank line of a text file ``what``.
 
@@ -112,16 +126,15 @@ def parse_lines(path: Path, parse, what: str, bad_lines: list[str] | None = None
     if not path.is_file():
         raise DataError(f"{path}: {what} not found")
     out, skipped = [], []
-    with open(path) as f:
-        for lineno, line in enumerate(f, 1):
-            if not line.strip():
-                continue
-            try:
-                out.append(parse(line, path, lineno))
-            except DataError as e:
-                if bad_lines is None:
-                    raise
-                skipped.append(str(e))
+    for lineno, line in enumerate(read_text(path, what).split("\n"), 1):
+        if not line.strip():
+            continue
+        try:
+            out.append(parse(line, path, lineno))
+        except DataError as e:
+            if bad_lines is None:
+                raise
+            skipped.append(str(e))
     if skipped:
         bad_lines.extend(skipped)
         log.warning("%s: skipped %d malformed line(s) of %d (data.skip_bad_samples=true); first: %s",

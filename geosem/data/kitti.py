@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from geosem.data.io import DataError, check_name, image_size, parse_lines
+from geosem.data.io import DataError, check_name, image_size, parse_lines, read_text
 from geosem.data.sample import CrossViewDataset, SampleMeta
 from geosem.data.vigor import val_split
 from geosem.geometry import KITTI_CAM_FROM_GPS_RF, SE2, wrap_deg, yaw_from_enu_heading
@@ -75,7 +75,7 @@ def read_intrinsics(path: Path) -> np.ndarray:
     """``K [3, 3]`` of the left colour camera from ``P_rect_02`` of calib_cam_to_cam.txt."""
     if not path.is_file():
         raise DataError(f"{path}: KITTI calibration file not found")
-    for line in path.read_text().splitlines():
+    for line in read_text(path, "KITTI calibration file").splitlines():
         if line.startswith("P_rect_02:"):
             vals = line.split(":", 1)[1].split()
             try:
@@ -90,10 +90,7 @@ def read_intrinsics(path: Path) -> np.ndarray:
 
 def read_heading(path: Path) -> float:
     """Heading (radians, 0 = east, CCW) = field 5 of an oxts data line."""
-    try:
-        fields = path.read_text().split()
-    except FileNotFoundError:
-        raise DataError(f"{path}: oxts file not found") from None
+    fields = read_text(path, "oxts file").split()
     try:
         return float(fields[5])
     except (IndexError, ValueError):

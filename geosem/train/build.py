@@ -24,7 +24,35 @@ def bind_run_device(cfg, log: logging.Logger | None = None):
 
     dev = bind_device(str(cfg.run.device))
     (log or logging.getLogger("geosem.train")).info("%s", describe_choice(dev))
+    init_process_state(cfg, dev)
     return dev
+
+
+DIST_TIMEOUT_S = {"cpu": 300.0}  # run.dist_timeout_s=0 on this device type; others: torch's 1800 s
+
+
+def dist_timeout_s(cfg, dev) -> float:
+    """``run.dist_timeout_s``, or its default for ``dev`` (300 s on CPU / gloo, 1800 s elsewhere)."""
+    t = float(getattr(cfg.run, "dist_timeout_s", 0.0) or 0.0)
+    if t < 0:
+        raise ValueError(f"run.dist_timeout_s={t}: expected a number of seconds > 0 (0: the default)")
+    return t or DIST_TIMEOUT_S.get(dev.type, 1800.0)
+
+
+def init_process_state(cfg, dev) -> None:
+    """accelerate's process state, made first here so that its process group (a multi-process
+    launch) gets the ``run.dist_timeout_s`` timeout: a peer that hangs (SIGSTOP, a stuck device)
+    then ends the collective of every rank waiting on it with an error instead of gloo's /
+    NCCL's 30 minutes. Later ``PartialState()`` / ``Accelerator()`` calls reuse this state."""
+    import datetime
+
+    from accelerate import PartialState
+
+    from devices import accelerate_cpu_flag, dist_env
+
+    if dist_env().world_size <= 1:
+        return
+    PartialState(cpu=accelerate_cpu_flag(dev), timeout=datetime.timedelta(seconds=dist_timeout_s(cfg, dev)))
 
 
 def make_accelerator(dev, **kwargs):

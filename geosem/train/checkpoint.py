@@ -220,7 +220,8 @@ def checksum_problems(folder: Path) -> list[str]:
     for name, digest in want.items():
         f = Path(folder) / name
         if not f.is_file():
-            bad.append(f"{name} missing")
+            if not name.startswith("rng_rank"):  # missing RNG state: load_checkpoint's own rule
+                bad.append(f"{name} missing")
         elif sha256_file(f) != digest:
             bad.append(f"{name} differs from its recorded SHA-256")
     return bad
@@ -407,7 +408,6 @@ def load_checkpoint(path: Path, rank: int = 0) -> dict[str, Any]:
     if missing:
         raise CheckpointError(f"{path} is not a complete checkpoint: missing {', '.join(missing)} "
                               f"(expected a <run>/checkpoints/step_<N> folder written by geosem train)")
-    verify_checksums(path)
     try:
         out = {"path": path, "model": read_tensors(path / "model.safetensors"),
                "trainer": _read_json(path / "trainer.json"),
@@ -422,6 +422,7 @@ def load_checkpoint(path: Path, rank: int = 0) -> dict[str, Any]:
         raise CheckpointError(f"{path}: unreadable checkpoint ({type(e).__name__}: {e})") from e
     if not isinstance(out["trainer"], dict) or "global_step" not in out["trainer"]:
         raise CheckpointError(f"{path / 'trainer.json'}: no global_step; not a geosem trainer state")
+    verify_checksums(path)  # files that read but changed (a flipped byte) are damaged too
     out["rng_is_own"] = rng_name == f"rng_rank{rank}"
     return out
 
@@ -450,21 +451,43 @@ def find_resumable(run_dir: Path, rank: int = 0, need_rng: bool = False
     return None, skipped
 
 
-def load_model_weights(model: torch.nn.Module, weights: dict[str, torch.Tensor], where: str) -> None:
-    """Load trainable weights; refuse missing or unexpected keys (frozen ones may be absent)."""
-    own = dict(model.state_dict())
-    unexpected = sorted(set(weights) - set(own))
+def check_weights_fit(model: torch.nn.Module, path: Path) -> None:
+    """CheckpointError unless the weights in ``path`` (names and shapes, read from the safetensors
+    header: no tensor is loaded) fit ``model`` as :func:`load_model_weights` requires."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}  # noqa: SIM118
+    except Exception as e:
+        raise CheckpointError(f"{path}: unreadable safetensors file, truncated or damaged "
+                              f"({type(e).__name__}: {e})") from e
+    own = model.state_dict()
+    _check_names_shapes(model, {k: (s, own[k].shape if k in own else None) for k, s in shapes.items()},
+                        str(path))
+
+
+def _check_names_shapes(model: torch.nn.Module, got: dict, where: str) -> None:
+    """``got``: name -> (checkpoint shape, model shape or None)."""
+    unexpected = sorted(k for k, (_, mine) in got.items() if mine is None)
     if unexpected:
         raise CheckpointError(f"{where}: weights not in the model: {', '.join(unexpected[:10])} "
                               f"(was it trained with another model config?)")
     trainable = {n for n, p in model.named_parameters() if p.requires_grad}
-    missing = sorted(trainable - set(weights))
+    missing = sorted(trainable - set(got))
     if missing:
         raise CheckpointError(f"{where}: trainable weights missing from the checkpoint: "
                               f"{', '.join(missing[:10])}")
-    wrong = [f"{k} {tuple(v.shape)} (model {tuple(own[k].shape)})" for k, v in weights.items()
-             if tuple(v.shape) != tuple(own[k].shape)]
+    wrong = [f"{k} {tuple(s)} (model {tuple(mine)})" for k, (s, mine) in got.items()
+             if tuple(s) != tuple(mine)]
     if wrong:
         raise CheckpointError(f"{where}: {len(wrong)} weights have another shape than the model's: "
                               f"{'; '.join(wrong[:5])} (was it trained with another model config?)")
+
+
+def load_model_weights(model: torch.nn.Module, weights: dict[str, torch.Tensor], where: str) -> None:
+    """Load trainable weights; refuse missing or unexpected keys (frozen ones may be absent)."""
+    own = dict(model.state_dict())
+    _check_names_shapes(model, {k: (v.shape, own[k].shape if k in own else None) for k, v in weights.items()},
+                        where)
     model.load_state_dict(weights, strict=False)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import sys
 from pathlib import Path
 
@@ -252,6 +253,25 @@ def train_main(cfg, run_dir: Path, resume: str | None, stop_at_step: int = 0, ex
             lock.release()
 
 
+class _HeldRecords(logging.Handler):
+    """Keeps the log records of the start, printed on stderr before the run dir may be written,
+    and writes them into ``train.log`` once it is opened (:meth:`replay`)."""
+
+    def __init__(self):
+        super().__init__(logging.INFO)
+        self.records: list[logging.LogRecord] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.records.append(record)
+
+    def replay(self, log: logging.Logger) -> None:
+        for h in log.handlers:
+            if isinstance(h, logging.FileHandler):
+                for r in self.records:
+                    h.handle(r)
+        self.records = []
+
+
 def _train_locked(cfg, run_dir: Path, resume, stop_at_step: int, extend: bool, lock) -> int:
     from devices import dist_env
     from geosem.config import save_resolved
@@ -262,16 +282,23 @@ def _train_locked(cfg, run_dir: Path, resume, stop_at_step: int, extend: bool, l
 
     is_main = dist_env().is_main
     setup_text_log(run_dir, is_main, to_file=False)  # nothing is written into the run dir yet
+    held = _HeldRecords()  # ... so the log lines until then go into train.log afterwards
+    LOG.addHandler(held)
     cleaned = _clean_leftovers(run_dir) if lock is not None else []  # before choosing a checkpoint
     ckpt, skipped = resolve_resume(run_dir, resume, need_rng=bool(cfg.run.deterministic))
     extended = _check_resumed_config(ckpt, cfg, extend) if ckpt is not None else []
     check_writable(run_dir)
+    ensure_synthetic(cfg)
+    ensure_encoder(cfg)
+    # built (and the checkpoint loaded) before the run dir is written: a refused resume writes nothing
+    trainer = Trainer(cfg, run_dir, resume=ckpt, stop_at_step=stop_at_step, extend=extend)
     moved = _set_aside_newer(run_dir, ckpt) if skipped and lock is not None else []
     best_note = _repair_best(run_dir, ckpt) if ckpt is not None and lock is not None else None
     if is_main:
         save_resolved(cfg, run_dir)
         write_environment(run_dir, str(cfg.run.device))
     setup_text_log(run_dir, is_main)
+    held.replay(LOG)
     if lock is not None and lock.stale:
         LOG.warning("took over the stale lock of %s (that process is gone)", describe(lock.stale))
     for what in cleaned:
@@ -286,9 +313,6 @@ def _train_locked(cfg, run_dir: Path, resume, stop_at_step: int, extend: bool, l
         LOG.warning("--extend: the run goes on past its planned end: %s", change)
     if resume == "auto" and ckpt is None:
         LOG.info("--resume auto: no checkpoint in %s, starting from scratch", run_dir)
-    ensure_synthetic(cfg)
-    ensure_encoder(cfg)
-    trainer = Trainer(cfg, run_dir, resume=ckpt, stop_at_step=stop_at_step, extend=extend)
     LOG.info("run directory %s (TensorBoard: tensorboard --logdir %s)", run_dir, run_dir / "tb")
     return fit(trainer)
 

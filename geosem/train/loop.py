@@ -17,7 +17,7 @@ import torch
 
 from geosem.train import build
 from geosem.train.batching import resolve_batch
-from geosem.train.checkpoint import CheckpointWriter, load_model_weights, restore_rng
+from geosem.train.checkpoint import CheckpointWriter, check_weights_fit, load_model_weights, restore_rng
 from geosem.train.evaluate import VizCollector, predict_modes, to_device
 from geosem.train.runlog import LOG, TBLogger
 from geosem.train.state import RunState, check_resume_config, config_yaml
@@ -34,6 +34,7 @@ class Trainer:
                  model: torch.nn.Module | None = None, extend: bool = False):
         self.cfg, self.run_dir, self.stop_at_step, self.extend = cfg, Path(run_dir), stop_at_step, extend
         self.stop_signal: int | None = None
+        self.resume_from = resume
         self._setup(model)
         self.state = RunState()
         if resume is not None:
@@ -72,6 +73,8 @@ class Trainer:
         self.scheduler = build.build_scheduler(cfg, self.optimizer.optimizer, self.total_steps)
         seed_everything(int(build.mix_seed(cfg.run.seed, acc.process_index)) % 2**32)
         self.ckpt = CheckpointWriter(self.run_dir, acc, cfg.train.keep_last)
+        if self.resume_from is not None:  # incompatible weights are refused before tb/ is written
+            check_weights_fit(self.unwrapped, Path(self.resume_from) / "model.safetensors")
         self.tb = TBLogger(self.run_dir / "tb", acc.is_main_process)
         LOG.info("%s; %d steps per epoch, %d steps in all; device %s", self.plan.describe(),
                  self.steps_per_epoch, self.total_steps, acc.device)
