@@ -429,8 +429,9 @@ def load_eval_model(ckpt: str | Path, overrides: list[str] | None = None, log=No
     dev = build.bind_run_device(cfg, log)
     acc = build.make_accelerator(dev, mixed_precision="no")
     model = build.build_model(cfg)
-    verify_checksums(ckpt)  # a flipped byte is a damaged checkpoint, not a silent evaluation
     weights = ckpt / "model.safetensors"
-    load_model_weights(model, read_tensors(weights), str(weights))
+    tensors = read_tensors(weights)
+    verify_checksums(ckpt)  # a flipped byte is a damaged checkpoint, not a silent evaluation
+    load_model_weights(model, tensors, str(weights))
     model.to(acc.device)
     return cfg, acc, model
