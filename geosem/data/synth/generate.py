@@ -61,14 +61,27 @@ def _remove_leftovers(out: Path) -> None:
             shutil.rmtree(p, ignore_errors=True)
 
 
+def _certified(root: Path) -> dict | None:
+    """The completion record of the marker file (None: an older or unfinished folder)."""
+    try:
+        rec = json.loads((root / MARKER).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return rec if isinstance(rec, dict) and rec.get("complete") is True else None
+
+
 def incomplete_reason(root: str | Path) -> str | None:
     """Why the data-set folder ``root`` (``<out>/VIGOR`` or ``<out>/KITTI``) is not a finished
     generation (None: finished, or not made by this generator).
 
-    A folder with the generator's marker but no ``<out>/synth_info.json`` listing its data set
-    is the remains of an interrupted generation (``synth_info.json`` is written last)."""
+    A folder with the generator's marker is finished when the marker certifies it (written into
+    the folder just before it is renamed into place: a copy of the folder stays valid) or when
+    ``<out>/synth_info.json`` (written last) lists its data set; anything else is the remains of
+    an interrupted generation (the generator before this check wrote in place)."""
     root = Path(root)
     if not (root / MARKER).is_file():
+        return None
+    if _certified(root):
         return None
     info = existing_info(root.parent)
     name = next((k for k, v in ROOTS.items() if v == root.name), None)
@@ -147,6 +160,10 @@ def generate(
         if "kitti" in sets:
             info["kitti"] = kitti.write_kitti(tmp, p, seed, bar)
     info["seconds"] = round(time.time() - t0, 2)
+    for name in sets:  # certify each folder before it goes into place
+        rec = {"complete": True, "preset": preset, "seed": int(seed), "version": SYNTH_VERSION,
+               "dataset": name, "note": "written by geosem synth; regenerating deletes this folder"}
+        (tmp / ROOTS[name] / MARKER).write_text(json.dumps(rec, indent=1) + "\n", encoding="utf-8")
     (out / INFO).unlink(missing_ok=True)  # the completion mark goes before the folders change ...
     fsync_dir(out)
     for name in sets:
