@@ -13,7 +13,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 SYNTH = ROOT / "data_cache" / "synth_tiny"
 ENV = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-TOY = ["data.dataset=toy", "model.backend=toy", "train.progress=false", "run.device=cpu", "train.val_images=0"]
+TOY = ["data.dataset=toy", "model.backend=toy", "train.progress=false", "run.device=cpu",
+       "train.val_images=0"]
 
 
 def script(patch: str, argv: list[str]) -> list[str]:
