@@ -242,7 +242,7 @@ def train_main(cfg, run_dir: Path, resume: str | None, stop_at_step: int = 0, ex
     lock = None
     if dist_env().is_main:
         try:
-            lock = RunLock(run_dir).acquire()
+            lock = RunLock(run_dir, doing="training (geosem train)").acquire()
         except PermissionError as e:
             raise RunDirError(f"cannot write into {run_dir} ({e.strerror}); the run needs a writable "
                               f"run dir") from e
