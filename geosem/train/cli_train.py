@@ -333,3 +333,21 @@ def run(args) -> int:
     except (ConfigError, ValueError, OSError, BadStepLimit, RunDirLocked, DeviceUnavailable) as e:
         print(f"geosem train: error: {e}", file=sys.stderr)
         return 1 if isinstance(e, BadStepLimit) else 2
+    except RuntimeError as e:  # a collective that timed out: a peer hung (run.dist_timeout_s)
+        if not is_dist_timeout(e):
+            raise
+        from devices import dist_env
+
+        print(f"geosem train: error: rank {dist_env().rank}: a collective operation waited longer than "
+              f"run.dist_timeout_s for a peer process (hung, stopped or dead); this rank stops, and the "
+              f"launcher ends the others ({type(e).__name__}: {str(e).splitlines()[0][:300]})",
+              file=sys.stderr)
+        return 3
+
+
+def is_dist_timeout(e: BaseException) -> bool:
+    """A process-group timeout (gloo: "Timed out waiting ...", NCCL / HCCL watchdog timeouts)."""
+    import torch.distributed as dist
+
+    text = str(e).lower()
+    return dist.is_available() and dist.is_initialized() and ("timed out" in text or "timeout" in text)
