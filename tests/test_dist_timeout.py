@@ -71,13 +71,18 @@ def test_the_process_group_gets_run_dist_timeout_s():
     import multiprocessing as mp
     import signal
 
+    import accelerate  # noqa: F401 (imported once here, not in each forked rank: minutes under load)
+    import torch  # noqa: F401
+
+    import geosem.train.cli_train  # noqa: F401
+
     ctx = mp.get_context("fork")
     out, port = ctx.Queue(), _free_port()
     procs = [ctx.Process(target=_rank, args=(r, port, out)) for r in (0, 1)]
     for p in procs:
         p.start()
     try:
-        what, waited = out.get(timeout=120)
+        what, waited = out.get(timeout=240)
     finally:
         for p in procs:
             if p.is_alive():
