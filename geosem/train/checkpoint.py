@@ -327,7 +327,7 @@ def best_for_reading(run_dir: Path, log=None) -> Path | None:
         if done and log is not None:
             log.warning("%s", done)
         return root / "best"
-    except (RunDirLocked, PermissionError) as e:  # another process trains it, or read-only
+    except (RunDirLocked, OSError) as e:  # another process trains it, or a read-only run dir
         why = best_problem(root, step)
         if why is None:
             return root / "best"
