@@ -225,13 +225,14 @@ def campaign(args) -> int:
     plan = ["SIGKILL"] * args.kills + ["SIGTERM"] * args.terms + ["damage"] * args.damages
     period = loop_seconds(ref_dir)
     print(f"reference: {time.monotonic() - t0:.0f} s in all, training loop {period:.1f} s")
-    plan += ["disk full"] * args.disk_fulls
     rng = random.Random(args.seed)
+    tried, survived, lost = defaultdict(int), defaultdict(int), defaultdict(int)
+    side_faults(args, out, ref_dir, rng, tried, survived)  # first: they need only the reference
+    plan += ["disk full"] * args.disk_fulls
     rng.shuffle(plan)
     # first: the kill in the best/ copy needs the attempt's first validation to find a new best
     plan = ["kill in best/ copy"] * min(1, args.best_kills) + ["second writer"] * args.doubles + plan
     best_repaired = []
-    tried, survived, lost = defaultdict(int), defaultdict(int), defaultdict(int)
     attempt, owed = 0, []  # (fault, step reached / damaged checkpoint's step, ...) until the next resume
     while True:
         fault = plan.pop(0) if plan else None
@@ -255,6 +256,7 @@ def campaign(args) -> int:
                                         survived)
             attempt += 1
             text = log_text(run_dir)[len(before_text):]
+            owed = settle(owed, text, code, lost, survived, best_repaired)
             if hit:
                 owed.append((fault, last_step(text)))
                 continue
@@ -279,21 +281,7 @@ def campaign(args) -> int:
             code = proc.wait()
         attempt += 1
         text = log_text(run_dir)[len(before_text):]
-        if owed and (code == 0 or "resumed" in text or "starting from scratch" in text):
-            floor = resumed_from(text)  # work between a fault and the step the run resumed from
-            for kind, reached, *damaged in reversed(owed):
-                lost[kind] += max(0, reached - floor)
-                if kind == "damage":
-                    fell_back = damaged[0] == "no checkpoint yet" or (
-                        "skipped a damaged checkpoint" in text and damaged[0] in text)
-                    survived[kind] += int(fell_back)
-                    note = f" past the damaged {damaged[0]}" if fell_back else ""
-                    print(f"  restart: resumed at step {floor}{note}")
-                if kind == "kill in best/ copy":
-                    best_repaired.append("re-copied it from step_" in text)
-                    print(f"  restart: best/ {'re-copied' if best_repaired[-1] else 'NOT repaired'}")
-                floor = max(floor, reached)
-            owed = []
+        owed = settle(owed, text, code, lost, survived, best_repaired)
         if hit:
             tried[fault] += 1
             owed.append((fault, last_step(text)))
@@ -322,7 +310,6 @@ def campaign(args) -> int:
     verdict = "bit-identical" if same else f"{n_tensors} tensors differ"
     print(f"\nfinal weights vs the uninterrupted run: {verdict}; best (m, step) {best} vs {ref_best}; "
           f"best/ {'a verified copy of' if best_ok else 'NOT'} step {ref_best[1]}")
-    side_faults(args, out, ref_dir, rng, tried, survived)
     print("\n| fault | tried | survived | optimizer steps recomputed |")
     print("| --- | ---: | ---: | ---: |")
     for f in ("SIGKILL", "SIGTERM", "damage", "second writer", *PATCHES, "kill in data generation"):
@@ -332,6 +319,27 @@ def campaign(args) -> int:
     total, ok = sum(tried.values()), sum(survived.values())
     print(f"\n{total} faults, {ok} survived; run dirs under {out}")
     return 0 if same and best_ok and ok == total else 1
+
+
+def settle(owed: list, text: str, code, lost, survived, best_repaired: list) -> list:
+    """At the restart after faults: the work lost, the damage fallen back past, best/ repaired.
+    Returns what is still owed (everything until an attempt resumed or started)."""
+    if not owed or not (code == 0 or "resumed" in text or "starting from scratch" in text):
+        return owed
+    floor = resumed_from(text)  # work between a fault and the step the run resumed from
+    for kind, reached, *damaged in reversed(owed):
+        lost[kind] += max(0, reached - floor)
+        if kind == "damage":
+            fell_back = damaged[0] == "no checkpoint yet" or (
+                "skipped a damaged checkpoint" in text and damaged[0] in text)
+            survived[kind] += int(fell_back)
+            note = f" past the damaged {damaged[0]}" if fell_back else ""
+            print(f"  restart: resumed at step {floor}{note}")
+        if kind == "kill in best/ copy":
+            best_repaired.append("re-copied it from step_" in text)
+            print(f"  restart: best/ {'re-copied' if best_repaired[-1] else 'NOT repaired'}")
+        floor = max(floor, reached)
+    return []
 
 
 def patched_attempt(fault: str, run_dir: Path, steps: int, log: Path, tried, survived
