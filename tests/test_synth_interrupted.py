@@ -81,9 +81,12 @@ def test_a_generation_killed_at_any_moment_is_regenerated_whole(tmp_path, refere
     time.sleep(delay)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
+    from geosem.data.synth.generate import generate
+
     for name in ("VIGOR", "KITTI"):  # under its final name a folder is complete or absent
         assert not (out / name).exists() or _tree(out / name) == reference[name]
-    _ensure(out)
+    # the rerun (geosem synth; geosem train generates only under ./data_cache/, issue 26)
+    assert not generate("tiny", out, seed=0, progress=False)["skipped"]
     assert (out / INFO).is_file() and _tree(out / "VIGOR") == reference["VIGOR"]
     assert not list(out.glob(".synth.tmp-*"))  # the killed run's temporary folder is gone
 
