@@ -114,6 +114,8 @@ def test_a_stopped_peer_ends_every_rank_with_a_clear_message(tmp_path):
     assert code not in (None, 0), run.text[-4000:]
     message = "rank 0: a collective operation waited longer than run.dist_timeout_s"
     assert message in run.text, run.text[-4000:]
-    assert run.seconds_after("waited longer than run.dist_timeout_s") < 60  # torchrun's grace, then SIGKILL
+    # then torchrun ends rank 1 (SIGTERM, SIGKILL after its 30 s grace): minutes at most, not gloo's 30
+    # (216 s measured on 2 cores at load average 19, most of it the launcher's own shutdown)
+    assert run.seconds_after("waited longer than run.dist_timeout_s") < 600
     left = subprocess.run(["pgrep", "-f", str(launcher)], capture_output=True, text=True).stdout.split()
     assert not left  # no rank left behind
