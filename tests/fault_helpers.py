@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -31,7 +32,8 @@ class Timed:
     def __init__(self, cmd: list[str], env: dict | None = None, cwd: Path = ROOT):
         self.t0 = time.monotonic()
         self.proc = subprocess.Popen(cmd, cwd=cwd, env=env or ENV, stdout=subprocess.PIPE,
-                                     stderr=subprocess.STDOUT, text=True, errors="replace")
+                                     stderr=subprocess.STDOUT, text=True, errors="replace",
+                                     start_new_session=True)  # its own group: a hang is killed whole
         self.lines: list[tuple[float, str]] = []
         self.reader = threading.Thread(target=self._read, daemon=True)
         self.reader.start()
@@ -45,7 +47,7 @@ class Timed:
         try:
             code = self.proc.wait(timeout)
         except subprocess.TimeoutExpired:
-            self.proc.kill()
+            os.killpg(self.proc.pid, signal.SIGKILL)  # with its children (loader workers, ranks)
             self.proc.wait()
             code = None
         self.t_exit = time.monotonic()
