@@ -444,8 +444,9 @@ def eval_kill(out: Path, ref_dir: Path, i: int, tried, survived) -> None:
                           capture_output=True).returncode
     after = {p.relative_to(dest): p.read_bytes() for p in dest.rglob("*") if p.is_file()}
     subprocess.run(base + ["eval.max_samples=4"], cwd=ROOT, env=ENV, capture_output=True, check=True)
-    n = len(folder_metrics(dest)["no_ransac/loc_m"].ids)
-    ok = code == -signal.SIGKILL and after == before and n == 4
+    n = len(folder_metrics(dest)["no_ransac/loc_m"].ids)  # min(4, the split's size)
+    whole = n == json.loads((dest / "metrics.json").read_text())["no_ransac"]["n_samples"] > 0
+    ok = code == -signal.SIGKILL and after == before and whole
     tried[fault] += 1
     survived[fault] += int(ok)
     print(f"{fault}: exit {code}; folder {'unchanged' if after == before else 'CHANGED'} after the kill; "
