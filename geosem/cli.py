@@ -85,16 +85,27 @@ def main(argv: list[str] | None = None) -> int:
     if not args.command:
         parser.print_help()
         return 2
-    if extra and isinstance(getattr(args, "overrides", None), list) and all(
-            "=" in e and not e.startswith("-") for e in extra):
-        args.overrides += extra  # key=value after an option (``geosem replay RUN --steps 6 k=v``)
-    elif extra:  # reported by the subcommand's parser, with the subcommand's usage
+    if extra and isinstance(getattr(args, "overrides", None), list):
+        # argparse takes one run of positionals: `k=v --flag k2=v2` leaves k2=v2 over; they are
+        # overrides too, in the order given
+        more = [a for a in extra if "=" in a and not a.startswith("-")]
+        args.overrides += more
+        extra = [a for a in extra if a not in more]
+    if extra:  # reported by the subcommand's parser, with the subcommand's usage
         parsers[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
+    code = 1  # an exception escaping the command: Python prints it and exits 1
     try:
-        return int(modules[args.command].run(args) or 0)
+        code = int(modules[args.command].run(args) or 0)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
-        return 130
+        code = 130
+    finally:
+        if argv is None:  # the process's own command: every exit path ends it (geosem/exits.py)
+            from geosem.exits import arm_exit_watchdog, reap_children
+
+            reap_children()
+            arm_exit_watchdog(code)
+    return code
 
 
 if __name__ == "__main__":

@@ -31,6 +31,25 @@ def bind_run_device(cfg, log: logging.Logger | None = None):
     return dev
 
 
+DIST_TIMEOUT_S = {"cpu": 300.0}  # run.dist_timeout_s=0 on this device type; others: torch's 1800 s
+
+
+def dist_timeout_s(cfg, dev) -> float:
+    """``run.dist_timeout_s``, or its default for ``dev`` (300 s on CPU / gloo, 1800 s elsewhere)."""
+    t = float(getattr(cfg.run, "dist_timeout_s", 0.0) or 0.0)
+    if t < 0:
+        raise ValueError(f"run.dist_timeout_s={t}: expected a number of seconds > 0 (0: the default)")
+    return t or DIST_TIMEOUT_S.get(dev.type, 1800.0)
+
+
+def init_process_state(cfg, dev) -> None:
+    """accelerate's process state, made first here so that its process group (a multi-process
+    launch) gets the ``run.dist_timeout_s`` timeout: a peer that hangs (SIGSTOP, a stuck device)
+    then ends the collective of every rank waiting on it with an error instead of gloo's /
+    NCCL's 30 minutes. Later ``PartialState()`` / ``Accelerator()`` calls reuse this state."""
+    process_state(dev, cfg)
+
+
 def start_processes(cfg, log: logging.Logger | None = None, quiet: bool = False):
     """Deterministic mode (before the process group: HCCL reads it then), the bound device and
     accelerate's process group; ``(device, processes)``. Safe to call again (the trainer does)."""
@@ -41,7 +60,7 @@ def start_processes(cfg, log: logging.Logger | None = None, quiet: bool = False)
     if cfg.run.deterministic and not (dist.is_available() and dist.is_initialized()):
         set_deterministic(True)
     dev = bind_device(str(cfg.run.device)) if quiet else bind_run_device(cfg, log)
-    return dev, process_state(dev).num_processes
+    return dev, process_state(dev, cfg).num_processes
 
 
 def apply_threads(cfg, log: logging.Logger | None = None) -> None:
@@ -127,11 +146,19 @@ def _state_kwargs(dev) -> dict:
     return {"cpu": False, "backend": "gloo"} if dev.type == "cpu" else {"cpu": False}
 
 
-def process_state(dev):
-    """accelerate's ``PartialState`` (the process group) for ``dev`` and the asked-for engine."""
+def process_state(dev, cfg=None):
+    """accelerate's ``PartialState`` (the process group) for ``dev`` and the asked-for engine;
+    with ``cfg``, a multi-process group gets the ``run.dist_timeout_s`` timeout (the first call
+    makes the group: later ``PartialState()`` / ``Accelerator()`` calls reuse it)."""
+    import datetime
+
     from accelerate import PartialState
 
+    from devices import dist_env
+
     kwargs = _state_kwargs(dev)  # checks DeepSpeed (and sets DS_ACCELERATOR) before it is imported
+    if cfg is not None and dist_env().world_size > 1:
+        kwargs["timeout"] = datetime.timedelta(seconds=dist_timeout_s(cfg, dev))
     if deepspeed_requested() and dev.type == "cpu":
         _no_shm_op()
     return PartialState(**kwargs)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import sys
 from pathlib import Path
 
@@ -105,6 +106,17 @@ def _set_aside_newer(run_dir: Path, ckpt: Path | None) -> list[tuple[str, str]]:
     return moved
 
 
+def _repair_best(run_dir: Path, ckpt: Path) -> str | None:
+    """``best/`` made a verified copy of the best step the resumed ``trainer.json`` names
+    (a kill inside the copy left it missing or stale); what was done, or why it could not be."""
+    from geosem.train.checkpoint import CheckpointError, best_step_of, repair_best
+
+    try:
+        return repair_best(run_dir, best_step_of(ckpt))
+    except CheckpointError as e:
+        return f"the best checkpoint could not be restored: {e}"
+
+
 def _check_resumed_config(ckpt: Path, cfg, extend: bool) -> list[str]:
     from geosem.train.checkpoint import CheckpointError
     from geosem.train.state import check_resume_config
@@ -167,16 +179,21 @@ def ensure_synthetic(cfg) -> None:
     preset, root = cfg.data.synth_preset, Path(cfg.data.root)
     if not preset or cfg.data.dataset == "toy":
         return
-    if root.exists():
+    from devices import dist_env
+    from geosem.data.synth.generate import incomplete_reason
+
+    unfinished = incomplete_reason(root) if root.exists() else None  # an interrupted generation
+    if root.exists() and unfinished is None:
         _check_synth_seed(cfg, root)
         _ensure_teacher_like(cfg)
         return
-    check_data_root(cfg)
-    from devices import dist_env
-
+    check_data_root(cfg)  # a missing root outside ./data_cache/ is refused, never generated
     if not dist_env().is_main:
-        raise FileNotFoundError(f"data.root {root} does not exist; generate it first "
-                                f"(geosem synth --preset {preset}) before a multi-process launch")
+        why = unfinished or f"data.root {root} does not exist"
+        raise FileNotFoundError(f"{why}; generate it first (geosem synth --preset {preset} --out "
+                                f"{root.parent}) before a multi-process launch")
+    if unfinished:
+        print(f"{unfinished}; regenerating it", file=sys.stderr)
     try:
         from geosem.data.synth import generate
     except ImportError as e:
@@ -241,7 +258,7 @@ def train_main(cfg, run_dir: Path, resume: str | None, stop_at_step: int = 0, ex
     lock = None
     if dist_env().is_main:
         try:
-            lock = RunLock(run_dir).acquire()
+            lock = RunLock(run_dir, doing="training (geosem train)").acquire()
         except PermissionError as e:
             raise RunDirError(f"cannot write into {run_dir} ({e.strerror}); the run needs a writable "
                               f"run dir") from e
@@ -274,6 +291,25 @@ def _log_failed_start(e: BaseException) -> None:
             handler.handle(record)
 
 
+class _HeldRecords(logging.Handler):
+    """Keeps the log records of the start, printed on stderr before the run dir may be written,
+    and writes them into ``train.log`` once it is opened (:meth:`replay`)."""
+
+    def __init__(self):
+        super().__init__(logging.INFO)
+        self.records: list[logging.LogRecord] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.records.append(record)
+
+    def replay(self, log: logging.Logger) -> None:
+        for h in log.handlers:
+            if isinstance(h, logging.FileHandler):
+                for r in self.records:
+                    h.handle(r)
+        self.records = []
+
+
 def _train_locked(cfg, run_dir: Path, resume, stop_at_step: int, extend: bool, lock) -> int:
     """Check, write the run's files, build the trainer, train. An error before the first step is
     a failed start: written into ``train.log`` when the run had begun writing it, and marked
@@ -302,6 +338,19 @@ def _choose_checkpoint(cfg, run_dir: Path, resume, extend: bool, lock):
 
 def _start(cfg, run_dir: Path, resume, stop_at_step: int, extend: bool, lock):
     from devices import dist_env
+    from geosem.train.runlog import LOG, setup_text_log
+
+    setup_text_log(run_dir, dist_env().is_main, to_file=False)  # nothing is written into the run dir yet
+    held = _HeldRecords()  # ... so the log lines until then go into train.log afterwards
+    LOG.addHandler(held)
+    try:
+        return _start_held(cfg, run_dir, resume, stop_at_step, extend, lock, held)
+    finally:
+        LOG.removeHandler(held)
+
+
+def _start_held(cfg, run_dir: Path, resume, stop_at_step: int, extend: bool, lock, held):
+    from devices import dist_env
     from geosem.config import save_resolved
     from geosem.train.build import apply_threads, start_processes
     from geosem.train.loop import Trainer
@@ -310,7 +359,6 @@ def _start(cfg, run_dir: Path, resume, stop_at_step: int, extend: bool, lock):
     from geosem.train.runlog import LOG, setup_text_log, write_environment
 
     is_main = dist_env().is_main
-    setup_text_log(run_dir, is_main, to_file=False)  # nothing is written into the run dir yet
     start_processes(cfg, quiet=True)  # the process group, so that rank 0 decides for all
     ckpt, cleaned, skipped, moved, extended = on_main(
         lambda: _choose_checkpoint(cfg, run_dir, resume, extend, lock))
@@ -318,10 +366,16 @@ def _start(cfg, run_dir: Path, resume, stop_at_step: int, extend: bool, lock):
         check_writable(run_dir)
     check_shared_dir(run_dir)
     apply_threads(cfg)  # before env.json: its machine fingerprint records the threads
+    ensure_synthetic(cfg)
+    ensure_encoder(cfg)
+    # built (and the checkpoint loaded) before the run dir is written: a refused resume writes nothing
+    trainer = Trainer(cfg, run_dir, resume=ckpt, stop_at_step=stop_at_step, extend=extend)
+    best_note = _repair_best(run_dir, ckpt) if ckpt is not None and lock is not None else None
     if is_main:
         save_resolved(cfg, run_dir)
         write_environment(run_dir, str(cfg.run.device))
     setup_text_log(run_dir, is_main)
+    held.replay(LOG)
     if lock is not None and lock.stale:
         LOG.warning("took over the stale lock of %s (that process is gone)", describe(lock.stale))
     for what in cleaned:
@@ -330,13 +384,12 @@ def _start(cfg, run_dir: Path, resume, stop_at_step: int, extend: bool, lock):
         LOG.warning("--resume auto: skipped a damaged checkpoint: %s", why)
     for old, new in moved:
         LOG.warning("moved the damaged %s aside to %s (kept for inspection, out of the rotation)", old, new)
+    if best_note:
+        LOG.warning("%s", best_note)
     for change in extended:
         LOG.warning("--extend: the run goes on past its planned end: %s", change)
     if resume == "auto" and ckpt is None:
         LOG.info("--resume auto: no checkpoint in %s, starting from scratch", run_dir)
-    ensure_synthetic(cfg)
-    ensure_encoder(cfg)
-    trainer = Trainer(cfg, run_dir, resume=ckpt, stop_at_step=stop_at_step, extend=extend)
     LOG.info("run directory %s (TensorBoard: tensorboard --logdir %s)", run_dir, run_dir / "tb")
     return trainer
 
@@ -357,3 +410,21 @@ def run(args) -> int:
     except (ConfigError, ValueError, OSError, BadStepLimit, RunDirLocked, DeviceUnavailable) as e:
         print(f"geosem train: error: {e}", file=sys.stderr)
         return 1 if isinstance(e, BadStepLimit) else 2
+    except RuntimeError as e:  # a collective that timed out: a peer hung (run.dist_timeout_s)
+        if not is_dist_timeout(e):
+            raise
+        from devices import dist_env
+
+        print(f"geosem train: error: rank {dist_env().rank}: a collective operation waited longer than "
+              f"run.dist_timeout_s for a peer process (hung, stopped or dead); this rank stops, and the "
+              f"launcher ends the others ({type(e).__name__}: {str(e).splitlines()[0][:300]})",
+              file=sys.stderr)
+        return 3
+
+
+def is_dist_timeout(e: BaseException) -> bool:
+    """A process-group timeout (gloo: "Timed out waiting ...", NCCL / HCCL watchdog timeouts)."""
+    import torch.distributed as dist
+
+    text = str(e).lower()
+    return dist.is_available() and dist.is_initialized() and ("timed out" in text or "timeout" in text)

@@ -14,8 +14,9 @@ from pathlib import Path
 
 from tqdm.contrib.logging import logging_redirect_tqdm
 
+from geosem.exits import shutdown_loader_iter
 from geosem.train.build import seed_train_loader
-from geosem.train.loop import STOP_CODES, Trainer
+from geosem.train.loop import STOP_CODES, BadStepLimit, Trainer
 from geosem.train.perf import Meter, RunStats, hms, memory_capacity, write_summary
 from geosem.train.runlog import LOG
 
@@ -161,7 +162,7 @@ def _run_epochs(tr: Trainer, bar, stats: RunStats) -> tuple[int, str]:
         tr.train_set.set_epoch(s.epoch)
         tr.loader.sampler.set_epoch(s.epoch, s.step_in_epoch)
         seed_train_loader(tr.loader, tr.cfg.run.seed, tr.acc.process_index, s.epoch)
-        it = iter(tr.loader)
+        it = tr._train_iter = iter(tr.loader)  # fit() ends its workers on every exit path
         end = False
         while not end and s.global_step < tr.total_steps:
             terms, bad, stop, data_s, compute_s = tr._step(it)
@@ -184,7 +185,7 @@ def _run_epochs(tr: Trainer, bar, stats: RunStats) -> tuple[int, str]:
             if tr.stop_at_step and s.global_step >= tr.stop_at_step:
                 tr.save()
                 return 0, "stop_at_step"
-        del it
+        it = tr._train_iter = None  # ends this epoch's workers (as `del it` did)
     if tr.state.last_checkpoint.rsplit("_", 1)[-1] != f"{s.global_step:08d}":
         tr.save()
     return 0, "finished"
@@ -205,6 +206,16 @@ def enable_faulthandler(run_dir: Path, rank: int) -> None:
     faulthandler.enable(open(path, "a"))  # noqa: SIM115 (lives as long as the run)
 
 
+def _check_some_step_counted(tr: Trainer, ran: int, bad: int) -> None:
+    """A run whose every step was skipped as non-finite learned nothing: BadStepLimit (exit 1),
+    not a success (label offsets outside the tile did exactly that)."""
+    if ran > 0 and bad == ran:
+        raise BadStepLimit(f"every one of the {ran} steps of this run was skipped (non-finite loss or "
+                           f"gradient; train.max_bad_steps={tr.cfg.train.max_bad_steps} was never reached): "
+                           f"nothing was learned; check the data (geosem check-data --targets) and the "
+                           f"learning rate")
+
+
 def fit(tr: Trainer) -> int:
     """Train to the end (or a stop); ``summary.json`` is written on every exit (main process)."""
     enable_faulthandler(tr.run_dir, tr.acc.process_index)
@@ -212,9 +223,11 @@ def fit(tr: Trainer) -> int:
     code, reason = None, "error"
     old = tr._install_signals()
     bar = _progress(tr)
+    first_step, first_bad = tr.state.global_step, tr.state.bad_total
     try:
         with logging_redirect_tqdm(loggers=[LOG]):  # log lines print above the bar, not inside it
             code, reason = _run_epochs(tr, bar, stats)
+        _check_some_step_counted(tr, tr.state.global_step - first_step, tr.state.bad_total - first_bad)
     except BaseException as e:
         code = 1
         reason = f"error {type(e).__name__}: {e}"
@@ -226,6 +239,10 @@ def fit(tr: Trainer) -> int:
                       tr.state.last_checkpoint or "none")
         raise
     finally:
+        shutdown_loader_iter(getattr(tr, "_train_iter", None))  # an error must not leave workers alive
+        # persistent training workers (build.train_loader) live in the loader's own iterator
+        shutdown_loader_iter(getattr(getattr(tr, "loader", None), "_iterator", None))
+        tr._train_iter = None
         if bar is not None:
             bar.close()
         tr.tb.close()
