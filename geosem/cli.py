@@ -28,7 +28,7 @@ COMMANDS = {
     "synth": "geosem.data.synth.cli",
     "check-data": "geosem.data.check",
     "targets": "geosem.teachers.cli",
-    "pretrain-encoder": "geosem.models.pretrain",
+    "pretrain-encoder": "geosem.models.cli_pretrain",
     "train": "geosem.train.cli_train",
     "eval": "geosem.train.cli_eval",
     "bench": "geosem.train.cli_bench",

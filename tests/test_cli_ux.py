@@ -83,7 +83,7 @@ def test_train_log_has_a_line_per_log_every_and_the_run_dir_records_the_environm
     lines = [ln for ln in (tmp_path / "train.log").read_text().splitlines() if re.search(r"INFO step \d", ln)]
     assert [re.search(r"step (\d+)/4", ln).group(1) for ln in lines] == ["2", "4"]
     for ln in lines:
-        assert re.search(r"loss pos=\S+ total=\S+ yaw=\S+ lr=\S+ samples/s=\S+", ln), ln
+        assert re.search(r"loss pos=\S+ total=\S+ yaw=\S+ lr=\S+ (grad_norm=\S+ )?samples/s=\S+", ln), ln
     env = json.loads((tmp_path / "env.json").read_text())
     assert env["geosem_version"] == __version__ and env["packages"]["torch"] and env["resolved"]["device"]
 
@@ -110,7 +110,7 @@ def test_log_lines_do_not_interleave_with_the_bar(tmp_path, monkeypatch):
     logged = [seg for seg in re.split(r"[\r\n]", text) if " INFO " in seg]
     assert len(logged) >= 4
     for seg in logged:  # each log line starts its own line: no bar text before it
-        assert re.match(r"\d\d:\d\d:\d\d INFO ", seg), repr(seg)
+        assert re.match(r"(\d{4}-\d\d-\d\d )?\d\d:\d\d:\d\d (\[\d+/\S+\] )?INFO ", seg), repr(seg)
 
 
 def test_yaml_no_is_the_no_choice_not_false():

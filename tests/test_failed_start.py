@@ -26,8 +26,10 @@ def test_a_failed_start_in_an_existing_run_dir_writes_the_error_into_train_log(t
     (run / "notes.txt").write_text("mine\n")
     monkeypatch.setattr("geosem.train.loop.Trainer", _boom)
     assert main(["train", "--config", "tiny", "--run-dir", str(run), *TOY]) == 2
-    log = (run / "train.log").read_text()
-    assert "ERROR failed to start: ValueError: the trainer could not be built" in log
+    # the trainer is built before the run's files are written (issue 27: a refused start writes
+    # nothing), so the error is on stderr and the folder holds only what the user put there
+    assert "the trainer could not be built" in capsys.readouterr().err
+    assert not any((run / f).exists() for f in ("train.log", "config.yaml", "env.json"))
     assert (run / "notes.txt").read_text() == "mine\n"  # nothing of the user's removed
 
 

@@ -200,7 +200,8 @@ def test_paper_fg2_dagger_has_fg2s_parameter_count():
     assert list(m.proj_dims) == [512, 256, 128] and m.proj_attn_layers == 3 and n == 41
     blocks = m.fg2_blocks * _block_count(c, m.fg2_heads, m.fg2_points, int(c * m.fg2_ffn_ratio))
     projectors = 2 * _projector_count(c, list(m.proj_dims), m.proj_attn_layers, d)
-    expect = n * n * c + blocks + projectors + _semantic_count(d, m.semantic_hidden, m.num_classes) + 1
+    # no semantic head: FG^2-dagger has no semantic loss, and an unused head is not built (issue 24)
+    expect = n * n * c + blocks + projectors + 1
     assert _trainable(model) == expect
     assert 55e6 < expect < 65e6, expect
 

@@ -52,11 +52,12 @@ def test_variant_selects_the_model_and_bad_choices_name_the_valid_ones():
 def test_contract_keys_and_shapes():
     pred = _model()(_batch())
     n, ng = 9, 81
-    for key in ["desc_grd", "desc_sat", "valid_grd", "valid_sat", "sem_logits_grd", "sem_logits_sat",
+    for key in ["desc_grd", "desc_sat", "valid_grd", "valid_sat",
                 "weights", "height_weights", "dustbin", "match_logits", "dustbin_sat", "dustbin_grd",
                 "surface_height", "occlusion_grd", "visibility_grd"]:
         assert key in pred, key
     assert "mass_grd" not in pred  # ViewBridge's pose solvers use P unweighted
+    assert "sem_logits_grd" not in pred  # no semantic loss: no semantic head (issue 24)
     assert pred["match_logits"].shape == (2, ng, ng)
     assert pred["visibility_grd"].shape == (2, n, n) and pred["surface_height"].shape == (2, n, n)
     valid = pred["valid_grd"]

@@ -24,7 +24,7 @@ import torch
 
 from devices import fp32_region
 from geosem.config import load_config
-from geosem.models.registry import build_model
+from geosem.models.build import build_model
 from geosem.models.testing import random_batch, random_targets, tiny_overrides
 
 pytestmark = pytest.mark.usefixtures("one_thread")

@@ -78,10 +78,10 @@ def configure(acc, cfg, plan) -> dict:
     # DeepSpeed checks micro x accumulation x world == train_batch_size, which an uneven split
     # breaks; each process gets its own shard's sizes (they only enter DeepSpeed's bookkeeping:
     # the loop draws and weighs the samples)
-    micro = plan.shard(acc.process_index)
+    micro = plan.shard(int(getattr(acc, "process_index", 0)))
     c["train_micro_batch_size_per_gpu"] = micro
     c["gradient_accumulation_steps"] = plan.accumulation
-    c["train_batch_size"] = micro * plan.accumulation * acc.num_processes
+    c["train_batch_size"] = micro * plan.accumulation * int(getattr(acc, "num_processes", plan.processes))
     c["gradient_clipping"] = float(t.grad_clip)
     c["optimizer"] = optimizer
     c.setdefault("zero_allow_untested_optimizer", True)
