@@ -148,7 +148,22 @@ def _valid_keys(node: Any, dotted: str) -> list[str]:
     return sorted(node.keys()) if isinstance(node, DictConfig) else []
 
 
+def upgrade_legacy_keys(node: Any, source: str) -> Any:
+    """Keys renamed since a config (or a checkpoint's ``config.yaml``) was written, mapped onto
+    their successors so old runs still load: ``model.encoder.imagenet_norm: true|false`` ->
+    ``model.encoder.input_norm: imagenet|fg2_unit`` (issue 25). A file giving both is refused."""
+    enc = node.get("model", {}).get("encoder") if isinstance(node, DictConfig) else None
+    if isinstance(enc, DictConfig) and "imagenet_norm" in enc:
+        if "input_norm" in enc:
+            raise ConfigError(f"{source}: model.encoder gives both imagenet_norm (old) and input_norm; "
+                              f"keep input_norm")
+        old = bool(enc.pop("imagenet_norm"))
+        enc["input_norm"] = "imagenet" if old else "fg2_unit"
+    return node
+
+
 def _merge(base: DictConfig, other: Any, source: str) -> DictConfig:
+    other = upgrade_legacy_keys(other, source)
     try:
         return OmegaConf.merge(base, other)
     except (ConfigKeyError, ConfigAttributeError) as e:

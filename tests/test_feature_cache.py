@@ -99,3 +99,14 @@ def test_oracle_encoder_reads_the_semantic_targets_and_trains_the_rest():
 
     with pytest.raises(ValueError, match="semantic targets"):
         model.encoder(batch["grd"])
+
+
+def test_an_old_config_with_imagenet_norm_still_loads(tmp_path):
+    from geosem.config import load_config
+
+    old = tmp_path / "old.yaml"
+    old.write_text("base: " + str(__import__("geosem.config", fromlist=["x"]).resolve_config_path("tiny"))
+                   + "\nmodel:\n  encoder: {imagenet_norm: false}\n")
+    assert load_config(old).model.encoder.input_norm == "fg2_unit"
+    old.write_text(old.read_text().replace("false", "true"))
+    assert load_config(old).model.encoder.input_norm == "imagenet"
