@@ -7,6 +7,9 @@ import pytest
 def restore_determinism(monkeypatch):
     monkeypatch.delenv("CUBLAS_WORKSPACE_CONFIG", raising=False)
     monkeypatch.delenv("HCCL_DETERMINISTIC", raising=False)
+    from devices import set_deterministic
+
+    set_deterministic(False)  # whatever an earlier in-process training left on
     yield
     from devices import set_deterministic
 

@@ -88,11 +88,13 @@ def test_zero2_trains_skips_nan_saves_resumes_exactly(tmp_path):
     assert shards == ["mp_rank_00_model_states.pt", "zero_pp_rank_0_mp_rank_00_optim_states.pt",
                       "zero_pp_rank_1_mp_rank_00_optim_states.pt"]
     assert json.loads((ck / "trainer.json").read_text())["engine"] == "deepspeed"
-    # gradients went through the reductions in FP32 only (at least one gradient's worth per step)
+    # gradients went through the reductions in FP32 (at least one gradient's worth per step); no
+    # reduced-precision reduction at all (the float64 ones are the logged max-over-ranks timings)
     for phase, ranks, steps in (("full", full, 9), ("resume", resumed, 3)):
         dtypes = ranks[0]["comm_dtypes"]
-        assert {k.split(":")[1] for k in dtypes} == {"torch.float32"}, (phase, dtypes)
-        assert sum(dtypes.values()) >= steps * a["trainable_numel"], (phase, dtypes)
+        assert {k.split(":")[1] for k in dtypes} <= {"torch.float32", "torch.float64"}, (phase, dtypes)
+        f32 = sum(v for k, v in dtypes.items() if k.endswith("torch.float32"))
+        assert f32 >= steps * a["trainable_numel"], (phase, dtypes)
     # zero_to_fp32 (docs/training.md) recovers the trained weights from the shards
     env = {**_ds_env(), "DS_ACCELERATOR": "cpu"}
     env.pop("ACCELERATE_USE_DEEPSPEED")

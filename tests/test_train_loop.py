@@ -73,9 +73,10 @@ def test_sigterm_saves_and_resume_is_exact(tmp_path):
 def test_sighup_saves_like_sigterm(tmp_path):
     """Closing the terminal (SIGHUP) saves a checkpoint and stops, as SIGTERM does (exit 129)."""
     torch.manual_seed(0)
+    before = signal.getsignal(signal.SIGHUP)  # SIG_IGN under nohup: restored to what it was
     tr, code = _run(tmp_path / "hup", model=SignalAt(2, signal.SIGHUP))
     assert code == 129 and tr.state.global_step == 2
-    assert signal.getsignal(signal.SIGHUP) is signal.SIG_DFL
+    assert signal.getsignal(signal.SIGHUP) is before
     assert latest_checkpoint(tmp_path / "hup").name == "step_00000002"
 
 

@@ -66,7 +66,7 @@ def start_processes(cfg, log: logging.Logger | None = None, quiet: bool = False)
 def apply_threads(cfg, log: logging.Logger | None = None) -> None:
     """``run.threads > 0``: set torch's intra-op CPU threads (the thread count changes the float
     reduction order, so it is part of the machine fingerprint, devices/fingerprint.py)."""
-    n = int(cfg.run.threads)
+    n = int(cfg.run.get("threads", 0) or 0)  # a partial config (geosem doctor) has none
     if n < 0:
         raise ValueError(f"run.threads={n}: expected 0 (torch's default) or a positive thread count")
     if n and torch.get_num_threads() != n:
