@@ -287,7 +287,7 @@ def loader_figures(cfg, args, demand: float, deadline: float) -> dict:
         from geosem.data.synth.generate import generate
         from geosem.data.synth.presets import get_preset
 
-        out = ROOT / "data_cache" / f"device_check_{preset}"
+        out = Path("data_cache") / f"device_check_{preset}"  # under the working directory, as data.root
         generate(preset, out, seed=0, datasets=("vigor",), progress=False)
         cities = list(get_preset(preset).vigor_cities)
         cfg = OmegaConf.merge(cfg, {"data": {"dataset": "vigor", "root": str(out / "VIGOR"),
