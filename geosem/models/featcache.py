@@ -107,8 +107,8 @@ class FeatureCache:
         os.replace(tmp, path)
 
     # ------------------------------------------------------------------ lookup
-    def _compute(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
-        out = self.encoder(images, True, wrap=self._wrap)
+    def _compute(self, images: torch.Tensor, wrap: bool) -> dict[str, torch.Tensor]:
+        out = self.encoder(images, True, wrap=wrap)
         entry = {"appearance": out["appearance"].float()}
         for i, r in enumerate(out["radial_feats"]):
             if r is not out["appearance"]:
@@ -130,7 +130,6 @@ class FeatureCache:
             if images.shape[-1] % s:
                 raise ValueError(f"model.encoder.cache: panorama width {images.shape[-1]} is not a "
                                  f"multiple of the encoder stride {s} (set data.grd_size)")
-        self._wrap = wrap
         n_off = s if wrap else 1
         per, keys = [], []
         for i in range(b):
@@ -140,7 +139,7 @@ class FeatureCache:
             if entry is None:
                 self.misses += 1
                 offs = torch.stack([torch.roll(img, -o, -1) for o in range(n_off)]) if wrap else img[None]
-                entry = self._compute(offs)
+                entry = self._compute(offs, wrap)
                 self._put(key, entry)
                 entry = self.mem.get(key, entry)
             else:
