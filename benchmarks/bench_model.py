@@ -234,10 +234,14 @@ def run_case(case: str, batch_size: int, repeats: int, vitl: bool, precision: st
     desc_grd = _detach(_stage(f"ground projector ({proj})", lambda: ground(x), repeats, res))
     desc_sat = _detach(_stage(f"satellite branch ({model.cfg.model.projector})",
                               lambda: model.sat(fs["appearance"]), repeats, res))
-    sem = _stage("semantic head (both)", lambda: [model.semantic(desc_grd), model.semantic(desc_sat)],
-                 repeats, res)
+    if model.semantic is not None:  # FG^2-dagger has no semantic head
+        sem = _stage("semantic head (both)", lambda: [model.semantic(desc_grd), model.semantic(desc_sat)],
+                     repeats, res)
+        sem_pred = {"sem_logits_grd": _detach(sem[0]), "sem_logits_sat": _detach(sem[1])}
+    else:
+        sem_pred = {}
     pred = {"desc_grd": desc_grd, "desc_sat": desc_sat, "weights": w, "likelihood": w,
-            "sem_logits_grd": _detach(sem[0]), "sem_logits_sat": _detach(sem[1]),
+            **sem_pred,
             "valid_grd": torch.ones(b, model.grid.n, model.grid.n, dtype=torch.bool),
             "valid_sat": torch.ones(b, model.grid.n, model.grid.n, dtype=torch.bool),
             "dustbin": model.dustbin.detach().clone().requires_grad_(True),

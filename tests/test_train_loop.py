@@ -157,10 +157,15 @@ def test_resume_accepts_keys_added_since_with_the_older_behaviour(tmp_path):
     old = OmegaConf.create(config_yaml(toy_config()))
     for k in ("protocol", "onecycle_pct", "onecycle_steps"):
         del old.train[k]
+    del old.eval["sample_forward"]  # added with per-sample evaluation (batched: the older code)
+    del old.run["dist_timeout_s"]  # a timeout for hung peers: may change on any resume
     saved = OmegaConf.to_yaml(old)
     check_resume_config(saved, toy_config(), tmp_path)
+    check_resume_config(saved, toy_config("run.dist_timeout_s=60"), tmp_path)
     with pytest.raises(ValueError, match=r"train.protocol: '<absent>' -> 'denseflow'"):
         check_resume_config(saved, toy_config("train.protocol=denseflow"), tmp_path)
+    with pytest.raises(ValueError, match=r"eval.sample_forward: '<absent>' -> True"):
+        check_resume_config(saved, toy_config("eval.sample_forward=true"), tmp_path)
 
 
 def test_resume_ignores_the_settings_of_another_back_end(tmp_path):

@@ -14,6 +14,7 @@ RESUME_MAY_CHANGE = (
     "run.name", "run.out_dir", "train.log_every", "train.image_every", "train.ckpt_every",
     "train.keep_last", "train.progress", "train.max_bad_steps", "data.num_workers", "eval.batch_size",
     "train.val_images", "run.threads",
+    "run.dist_timeout_s",  # how long a hung peer is waited for: never changes what a step computes
 )
 
 
@@ -59,7 +60,8 @@ def config_yaml(cfg) -> str:
 EXTENDABLE = ("train.max_steps", "train.epochs")
 # keys added to the config after runs were made, with the value that computes what the older code
 # did: a checkpoint without the key resumes when the key has that value
-ADDED_KEYS = {"train.protocol": "shared", "train.onecycle_pct": 0.05, "train.onecycle_steps": 0}
+ADDED_KEYS = {"train.protocol": "shared", "train.onecycle_pct": 0.05, "train.onecycle_steps": 0,
+              "eval.sample_forward": False}
 
 
 def _added_with_old_behaviour(diff: str) -> bool:
