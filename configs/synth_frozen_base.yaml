@@ -7,7 +7,8 @@
 # the unknown-orientation augmentation is served exactly from 8 cached sub-column offsets.
 # Departures from synth_fg2_base.yaml: the `study` preset (1,600 training panoramas), 128 x 256
 # panoramas -> 16 x 32 features (4x finer than 8 x 16), 168-px tiles -> 21 x 21 features (one per
-# BEV cell), Adam 3e-4 with 50 warm-up steps and a cosine decay (non-paper: paper 1e-4 constant).
+# BEV cell), Adam 1e-3 with 50 warm-up steps and a cosine decay (non-paper: paper 1e-4 constant;
+# docs/study.md measures 1e-3 against 3e-4: FG2-dagger 5.5 vs 7.0 m validation median at step 800).
 base: synth_fg2_base.yaml
 data:
   synth_preset: study
@@ -25,7 +26,7 @@ model:
     cache_dir: data_cache/features
 train:
   max_steps: 1000
-  lr: 3.0e-4
+  lr: 1.0e-3
   lr_schedule: cosine
   warmup_steps: 50
   log_every: 25

@@ -73,8 +73,8 @@ def test_every_fg2_config_loads_with_its_variant_settings():
         assert (cfg.model.height_mode, cfg.loss.geometry, cfg.loss.semantic, cfg.loss.hard_negative) == (
             mode, geo, sem, hn), path
         beta = 1.0 if cfg.data.dataset == "kitti" else 100.0  # KITTI: orientation known up to +-10 deg
-        # the frozen-encoder regime (issue 22) trains at 3e-4 with a cosine decay (non-paper, documented)
-        lr = 3e-4 if Path(path).stem.startswith("synth_frozen_") else 1e-4
+        # the frozen-encoder regime (issue 22) trains at 1e-3 with a cosine decay (non-paper, documented)
+        lr = 1e-3 if Path(path).stem.startswith("synth_frozen_") else 1e-4
         assert cfg.loss.beta == beta and cfg.train.lr == lr and cfg.train.weight_decay == 0.0
         assert cfg.data.area == "cross" and cfg.data.orientation == "unknown" and cfg.run.seed == 0
         if path.endswith(f"vigor_cross_unknown_{variant}.yaml"):
