@@ -55,6 +55,63 @@ def test_a_kill_inside_the_eval_writes_leaves_the_previous_folder_whole(tmp_path
     assert len(folder_metrics(out)["ransac/loc_m"].ids) == 12
     assert main(_eval_argv(toy_run, out, "eval.max_samples=6")) == 0  # a rerun replaces it whole
     assert len(folder_metrics(out)["no_ransac/loc_m"].ids) == 6
+    assert not list(tmp_path.glob(".eval.*"))  # and removes the killed evaluation's leftover
+
+
+def _dead_pid() -> int:
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def _folder(path, text):
+    path.mkdir(parents=True)
+    (path / "metrics.json").write_text(text)
+    return path
+
+
+def test_atomic_dir_removes_only_the_leftovers_of_writers_killed_on_this_host(tmp_path):
+    """A killed writer's temporary folder goes; a living writer's, another host's, and other
+    folders' stay."""
+    import os
+    import socket
+
+    from geosem.train.serialize import atomic_dir
+
+    host, out = socket.gethostname(), tmp_path / "eval"
+    _folder(out, "old")
+    dead = _folder(tmp_path / f".eval.tmp-{host}-{_dead_pid()}", "half")
+    dead_old = _folder(tmp_path / f".eval.old-{host}-{_dead_pid()}", "older")  # final exists: removed
+    alive = _folder(tmp_path / f".eval.tmp-{host}-{os.getppid()}", "writing")
+    remote = _folder(tmp_path / f".eval.tmp-otherhost-{_dead_pid()}", "writing elsewhere")
+    other = _folder(tmp_path / f".eval_1.tmp-{host}-{_dead_pid()}", "another folder's")
+    with atomic_dir(out) as dest:
+        (dest / "metrics.json").write_text("new")
+    assert (out / "metrics.json").read_text() == "new"
+    assert not dead.exists() and not dead_old.exists()
+    assert alive.is_dir() and remote.is_dir() and other.is_dir()
+
+
+def test_atomic_dir_puts_back_a_folder_moved_aside_by_a_writer_killed_between_its_renames(tmp_path):
+    """Killed between moving the old folder aside and renaming its own into place, a writer left
+    no folder under the final name: the next writer puts the old one back before it starts, so
+    that its own failure leaves the old folder, as after any other failure."""
+    import socket
+
+    from geosem.train.serialize import atomic_dir
+
+    host, out = socket.gethostname(), tmp_path / "eval"
+    pid = _dead_pid()
+    _folder(tmp_path / f".eval.old-{host}-{pid}", "old, complete")
+    _folder(tmp_path / f".eval.tmp-{host}-{pid}", "new, complete")
+    with pytest.raises(RuntimeError, match="failed"), atomic_dir(out) as dest:
+        (dest / "metrics.json").write_text("never")
+        raise RuntimeError("the rerun failed")
+    assert (out / "metrics.json").read_text() == "old, complete"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["eval"]
 
 
 def test_compare_refuses_an_evaluation_folder_without_metrics_json(tmp_path, toy_run):

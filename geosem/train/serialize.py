@@ -131,18 +131,54 @@ def replace_dir(tmp: Path, final: Path, tag: str) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
+def _gone(tag: str, host: str) -> bool:
+    """Whether the writer named by ``tag`` (``<host>-<pid>``) was a process of this host that no
+    longer exists. A writer of another host, or one whose pid cannot be probed, is not gone."""
+    name, _, pid = tag.rpartition("-")
+    if name != host or not pid.isdigit():
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return True
+    except OSError:  # PermissionError: the pid is alive, another user's
+        return False
+    return False
+
+
+def remove_dead_writers(final: Path, host: str) -> None:
+    """The leftovers of writers of ``final`` (by :func:`atomic_dir`) killed on this host: a folder
+    moved aside between the two renames of :func:`replace_dir` goes back to ``final`` when
+    ``final`` is absent (else it is removed), and a temporary folder is removed. A living
+    writer's folders, and those of other hosts, are left alone."""
+    import shutil
+
+    for kind in ("old", "tmp"):  # "old" first: it may have to become final again
+        prefix = f".{final.name}.{kind}-"
+        for p in sorted(final.parent.glob(f"{prefix}*")):
+            if not _gone(p.name[len(prefix):], host):
+                continue
+            if kind == "old" and not final.exists():
+                os.replace(p, final)  # the complete old folder of a kill between the renames
+            else:
+                shutil.rmtree(p, ignore_errors=True)
+
+
 @contextmanager
 def atomic_dir(final: Path) -> Iterator[Path]:
     """``with atomic_dir(out) as tmp:`` write a folder's files into ``tmp`` (a hidden sibling
     named after this host and process); on success ``tmp`` replaces ``out`` by renames, on an
-    error it is removed. A reader therefore sees the old folder, or the new one complete."""
+    error it is removed. A reader therefore sees the old folder, or the new one complete. The
+    leftovers of earlier writers killed on this host go first (:func:`remove_dead_writers`)."""
     import shutil
     import socket
 
     final = Path(final)
-    tag = f"{socket.gethostname()}-{os.getpid()}"
+    host = socket.gethostname()
+    tag = f"{host}-{os.getpid()}"
     tmp = final.with_name(f".{final.name}.tmp-{tag}")
     final.parent.mkdir(parents=True, exist_ok=True)
+    remove_dead_writers(final, host)
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     try:
