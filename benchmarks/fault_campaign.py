@@ -14,7 +14,8 @@ with exit 2 within 30 s of the error although a loader worker is alive. Outside 
 exception in a DataLoader worker (2 workers; non-zero exit within 30 s of the error), SIGKILLs
 of ``geosem synth --preset tiny`` at random moments of its writing (every folder under its final
 name complete or absent; the rerun gives the reference generation exactly), and a SIGKILL inside
-the writes of ``geosem eval`` (the previous folder stays whole; a rerun replaces it).
+the writes of ``geosem eval`` (the previous folder stays whole; a rerun replaces it and removes
+the killed writer's temporary folder).
 
 Every training is a ``geosem train --resume auto`` subprocess (CPU, ``run.deterministic=true``,
 one thread, one loader worker, 5 steps per epoch, a checkpoint every 2 steps, validation every 4,
@@ -318,7 +319,7 @@ def campaign(args) -> int:
             shown = lost[f] if f in lost or f in ("SIGKILL", "SIGTERM", "damage") else "-"
             print(f"| {f} | {tried[f]} | {survived[f]} | {shown} |")
     total, ok = sum(tried.values()), sum(survived.values())
-    print(f"\n{total} faults, {ok} survived; run dirs under {out}")
+    print(f"\n{total} faults, {ok} survived; {time.monotonic() - t0:.0f} s in all; run dirs under {out}")
     return 0 if same and best_ok and ok == total else 1
 
 
@@ -447,11 +448,12 @@ def eval_kill(out: Path, ref_dir: Path, i: int, tried, survived) -> None:
     subprocess.run(base + ["eval.max_samples=4"], cwd=ROOT, env=ENV, capture_output=True, check=True)
     n = len(folder_metrics(dest)["no_ransac/loc_m"].ids)  # min(4, the split's size)
     whole = n == json.loads((dest / "metrics.json").read_text())["no_ransac"]["n_samples"] > 0
-    ok = code == -signal.SIGKILL and after == before and whole
+    left = sorted(p.name for p in out.glob(f".{dest.name}.*"))  # the killed writer's files, removed
+    ok = code == -signal.SIGKILL and after == before and whole and not left
     tried[fault] += 1
     survived[fault] += int(ok)
     print(f"{fault}: exit {code}; folder {'unchanged' if after == before else 'CHANGED'} after the kill; "
-          f"the rerun wrote {n} samples")
+          f"the rerun wrote {n} samples; leftovers after the rerun: {left or 'none'}")
 
 
 def main() -> int:
