@@ -151,11 +151,12 @@ def remove_dead_writers(final: Path, host: str) -> None:
     moved aside between the two renames of :func:`replace_dir` goes back to ``final`` when
     ``final`` is absent (else it is removed), and a temporary folder is removed. A living
     writer's folders, and those of other hosts, are left alone."""
+    import glob
     import shutil
 
     for kind in ("old", "tmp"):  # "old" first: it may have to become final again
         prefix = f".{final.name}.{kind}-"
-        for p in sorted(final.parent.glob(f"{prefix}*")):
+        for p in sorted(final.parent.glob(f"{glob.escape(prefix)}*")):
             if not _gone(p.name[len(prefix):], host):
                 continue
             if kind == "old" and not final.exists():
