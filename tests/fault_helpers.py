@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SYNTH = ROOT / "data_cache" / "synth_tiny"
+SYNTH = Path("data_cache") / "synth_tiny"  # relative to the working directory
 ENV = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 TOY = ["data.dataset=toy", "model.backend=toy", "train.progress=false", "run.device=cpu",
        "train.val_images=0"]
@@ -67,11 +67,15 @@ class Timed:
 
 
 def copy_tiny_vigor(dest: Path) -> Path:
-    """A private copy of the tiny synthetic VIGOR set (its synth_info.json too); returns its root."""
-    if not (SYNTH / "synth_info.json").is_file():
-        subprocess.run([sys.executable, "-m", "geosem", "synth", "--preset", "tiny", "--out", str(SYNTH)],
+    """A private copy of the tiny synthetic VIGOR set (its synth_info.json too); returns its root.
+
+    The shared set is generated once under the working directory's ``data_cache/`` (under the
+    suite: the session's shared cache, tests/conftest.py), never into the repository."""
+    synth = Path.cwd() / SYNTH
+    if not (synth / "synth_info.json").is_file():
+        subprocess.run([sys.executable, "-m", "geosem", "synth", "--preset", "tiny", "--out", str(synth)],
                        cwd=ROOT, env=ENV, check=True, capture_output=True)
     dest.mkdir(parents=True, exist_ok=True)
-    shutil.copytree(SYNTH / "VIGOR", dest / "VIGOR", ignore=shutil.ignore_patterns("resized"))
-    shutil.copy2(SYNTH / "synth_info.json", dest / "synth_info.json")
+    shutil.copytree(synth / "VIGOR", dest / "VIGOR", ignore=shutil.ignore_patterns("resized"))
+    shutil.copy2(synth / "synth_info.json", dest / "synth_info.json")
     return dest / "VIGOR"
