@@ -8,7 +8,8 @@ import pytest
 import torch
 from data_fixtures import write_image
 
-from geosem.data.io import header_size, image_size, read_bytes, read_rgb, reduce_flag, resize_map
+from geosem.data import io
+from geosem.data.io import area_resize, header_size, image_size, read_bytes, read_rgb, reduce_flag, resize_map
 from geosem.data.sample import collate
 
 
@@ -33,6 +34,93 @@ def test_header_size_and_reduced_decode(tmp_path, ext):
     assert np.abs(small.astype(float) - ref).mean() < 3.0  # DCT-domain reduction ~ area average
     full, _ = read_rgb(p)
     assert np.abs(full.astype(float) - img).mean() < 3.0  # RGB order preserved
+
+
+def _cv_area(img, hw):
+    return cv2.resize(img, (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
+
+
+@pytest.mark.parametrize("shape,out,fast", [
+    ((80, 160, 3), (50, 100), True),  # 8 / 5 both axes: VIGOR's 1024x512 -> 320x640 after the 1/2 decode
+    ((40, 40, 3), (32, 32), True),  # 5 / 4: the 640-px tile -> 512
+    ((30, 45, 3), (20, 30), True),  # 3 / 2
+    ((40, 64, 3), (40, 40), True),  # one axis only
+    ((64, 48), (40, 30), True),  # single channel
+    ((64, 128, 3), (32, 64), False),  # integer factor: OpenCV's own fast path
+    ((71, 100, 3), (50, 70), False),  # period 71 > AREA_MAX_PERIOD
+    ((20, 40, 3), (30, 60), False),  # upscale
+])
+def test_area_resize_matches_opencv_inter_area(shape, out, fast, monkeypatch):
+    img = np.random.default_rng(1).integers(0, 256, shape, dtype=np.uint8)
+    ref = _cv_area(img, out)
+    if fast:  # the matrix path must not call cv2.resize
+        monkeypatch.setattr(io.cv2, "resize", lambda *a, **k: pytest.fail("cv2.resize called"))
+    got = area_resize(img, out)
+    monkeypatch.undo()
+    assert got.shape == ref.shape and got.dtype == np.uint8
+    diff = np.abs(got.astype(int) - ref)
+    assert diff.max() <= 1 and diff.mean() < 0.01  # float summation order only
+
+
+def test_area_resize_field_of_view():
+    """Output pixel j spans input [j s, (j + 1) s), s = 8 / 5: a block on period boundaries lands
+    exactly on its output pixels, and a one-pixel line at any column c gives every output pixel
+    its overlap share, 250 |[c, c + 1) & [j s, (j + 1) s)| / s (a shift by a pixel fails)."""
+    img = np.zeros((80, 160), np.uint8)
+    img[16:32, 48:64] = 200  # input rows 16..32, cols 48..64 -> output 10..20, 30..40
+    got = area_resize(img, (50, 100))
+    want = np.zeros((50, 100), np.uint8)
+    want[10:20, 30:40] = 200
+    np.testing.assert_array_equal(got, want)
+    s, j = 1.6, np.arange(100)
+    for c in (0, 1, 37, 101, 158, 159):
+        line = np.zeros((80, 160), np.uint8)
+        line[:, c] = 250
+        prof = area_resize(line, (50, 100))[25].astype(float)
+        overlap = np.clip(np.minimum(c + 1, (j + 1) * s) - np.maximum(c, j * s), 0, None)
+        np.testing.assert_allclose(prof, np.rint(250 * overlap / s), atol=1, err_msg=f"column {c}")
+
+
+def test_reduced_jpeg_decode_keeps_geometry_and_matches_full_decode(tmp_path):
+    """read_rgb at VIGOR's ratios (2048 x 1024 -> 640 x 320, here / 8): 1/2 DCT-domain decode + area
+    resize against full decode + area resize, and markers at known pixels where they belong."""
+    h, w, out = 256, 512, (80, 160)
+    yy, xx = np.mgrid[0:h, 0:w]
+    img = np.stack([(xx * 255 // w), (yy * 255 // h), np.full((h, w), 90)], -1).astype(np.uint8)
+    marks = [(40, 80), (128, 256), (200, 448), (16, 496)]  # (row, col) of 8 x 8 markers' top-left
+    for r, c in marks:
+        img[r : r + 8, c : c + 8] = 255
+    p = tmp_path / "pano.jpg"
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 98])
+    buf.tofile(str(p))
+    assert reduce_flag("jpeg", (h, w), out)[1] == 2
+    got, native = read_rgb(p, out)
+    assert native == (h, w) and got.shape == (*out, 3)
+    ref = _cv_area(read_rgb(p)[0], out)  # full decode, then the same area resize
+    diff = np.abs(got.astype(int) - ref)
+    assert diff.mean() < 1.0 and diff.max() <= 40  # measured on this image: mean 0.15, max 17
+    s = w / out[1]  # 3.2 input px per output px on both axes
+    for r, c in marks:  # marker centre (r + 4, c + 4) in input px -> (r + 4) / s - 0.5 in output px
+        win = got[..., 2].astype(float) - 90  # the blue channel is flat 90 except at the markers
+        r0, c0 = int((r + 4) / s), int((c + 4) / s)
+        patch = np.clip(win[r0 - 3 : r0 + 4, c0 - 3 : c0 + 4], 0, None)
+        ys, xs = np.mgrid[r0 - 3 : r0 + 4, c0 - 3 : c0 + 4]
+        cy, cx = (patch * ys).sum() / patch.sum(), (patch * xs).sum() / patch.sum()
+        assert abs(cy - ((r + 4) / s - 0.5)) < 0.5 and abs(cx - ((c + 4) / s - 0.5)) < 0.5, (r, c, cy, cx)
+
+
+def test_rgb_decode_flag_and_the_bgr_fallback_agree(tmp_path, monkeypatch):
+    img = cv2.GaussianBlur(np.random.default_rng(2).integers(0, 255, (96, 160, 3)).astype(np.uint8), (0, 0), 2)
+    for ext in (".jpg", ".png"):
+        p = tmp_path / f"x{ext}"
+        write_image(p, img)
+        a, _ = read_rgb(p, (60, 100))
+        monkeypatch.setattr(io, "_COLOR_RGB", None)  # an OpenCV before 4.11: BGR decode + cvtColor
+        assert io.rgb_flag(cv2.IMREAD_COLOR) is None
+        b, _ = read_rgb(p, (60, 100))
+        monkeypatch.undo()
+        np.testing.assert_array_equal(a, b)
+        assert np.abs(a.astype(float) - _cv_area(img, (60, 100))).mean() < 3.0  # RGB, not BGR
 
 
 def test_resize_map_kinds():

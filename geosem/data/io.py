@@ -7,7 +7,9 @@ Every function works on whole arrays (no Python loops over pixels). Images come 
 
 from __future__ import annotations
 
+import functools
 import logging
+import math
 import os
 import struct
 import sys
@@ -22,6 +24,12 @@ _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 _PNG_END = b"IEND\xaeB`\x82"
 log = logging.getLogger(__name__)
 _REDUCED = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2))
+# OpenCV >= 4.11 decodes straight to RGB (libjpeg-turbo / libpng write RGB); older ones need cvtColor
+_COLOR_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)
+# separable area resize (area_resize): the longest period handled by the matrix path, and the
+# largest single BLAS product it issues (OpenBLAS stays single-threaded below 2^18 multiply-adds)
+AREA_MAX_PERIOD = 32
+_AREA_MAX_GEMM = 1 << 18
 
 
 class DataError(ValueError):
@@ -213,20 +221,98 @@ def reduce_flag(fmt: str, native_hw: tuple[int, int], out_hw: tuple[int, int] | 
     return cv2.IMREAD_COLOR, 1
 
 
+def rgb_flag(flag: int) -> int | None:
+    """``flag`` (``IMREAD_COLOR`` or ``IMREAD_REDUCED_COLOR_*``) asking for RGB output, or None
+    when this OpenCV cannot (before 4.11: decode BGR, then ``cvtColor``)."""
+    if _COLOR_RGB is None:
+        return None
+    return (flag & ~cv2.IMREAD_COLOR) | _COLOR_RGB
+
+
 def read_rgb(path: str | Path, out_hw: tuple[int, int] | None = None) -> tuple[np.ndarray, tuple[int, int]]:
     """Decode ``path`` to RGB ``uint8 [H, W, 3]`` at ``out_hw`` (``None``: native size).
 
     Returns the image and the native ``(height, width)``. JPEGs are decoded at 1/2, 1/4 or 1/8
-    size when that is still at least ``out_hw``; the rest of the way uses ``INTER_AREA``.
+    size when that is still at least ``out_hw`` (libjpeg's DCT-domain scaling, each output pixel
+    the average of its 2x2 / 4x4 / 8x8 block's frequencies: the same field of view, pixel edges on
+    pixel edges); the rest of the way is an area resize (:func:`area_resize`). The decoder writes
+    RGB itself where OpenCV can (:func:`rgb_flag`).
     """
     buf = read_bytes(path)
     fmt, h, w = header_size(buf, path)
     check_complete(buf, fmt, path)
     flag, _ = reduce_flag(fmt, (h, w), out_hw)
-    img = imdecode_checked(buf, flag, fmt, path)
+    rgb = rgb_flag(flag)
+    img = imdecode_checked(buf, flag if rgb is None else rgb, fmt, path)
     if out_hw is not None and img.shape[:2] != tuple(out_hw):  # per-channel: the same before or after
-        img = cv2.resize(img, (out_hw[1], out_hw[0]), interpolation=cv2.INTER_AREA)
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB), (h, w)
+        img = area_resize(img, out_hw)
+    return (cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if rgb is None else img), (h, w)
+
+
+@functools.lru_cache(maxsize=64)
+def _area_period(n_in: int, n_out: int) -> np.ndarray | None:
+    """The area weights of one period of an ``n_in -> n_out`` downscale, ``float32 [q, p]``
+    (``p / q = n_in / n_out`` in lowest terms; row ``j`` is output pixel ``j``'s share of input
+    pixels ``0..p-1``: the overlap of ``[i, i + 1)`` with ``[j p / q, (j + 1) p / q)`` divided by
+    ``p / q``, as OpenCV's ``INTER_AREA`` weighs them); None when ``p > AREA_MAX_PERIOD``."""
+    g = math.gcd(n_in, n_out)
+    p, q = n_in // g, n_out // g
+    if p > AREA_MAX_PERIOD:
+        return None
+    wts = np.zeros((q, p), np.float64)
+    for j in range(q):  # in units of 1/q input pixel: exact integers
+        a, b = j * p, (j + 1) * p
+        for i in range(a // q, -(-b // q)):
+            wts[j, i] = (min(b, (i + 1) * q) - max(a, i * q)) / p
+    return wts.astype(np.float32)
+
+
+@functools.lru_cache(maxsize=64)
+def _area_kron(n_in: int, n_out: int, channels: int):
+    """``kron(W^T, I_channels)`` of :func:`_area_period` as a torch tensor ``[p C, q C]``: the
+    horizontal pass of an interleaved ``[.., W, C]`` row as one matrix product."""
+    import torch
+
+    return torch.from_numpy(np.kron(_area_period(n_in, n_out).T, np.eye(channels, dtype=np.float32)))
+
+
+def area_resize(img: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
+    """``cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA)`` of a ``uint8 [H, W]`` or
+    ``[H, W, C]`` image, computed faster where the factor is a short-period fraction.
+
+    A downscale by a non-integer ``p / q`` (VIGOR's 1024 -> 640 after the 1/2 JPEG decode: 8 / 5;
+    the tile's 640 -> 512: 5 / 4) has the same weights on every block of ``p`` input pixels, so
+    each axis is one matrix product: the vertical pass as ``[q, p] @ [p, W C]`` per block of rows
+    (numpy), the horizontal one as ``[rows, p C] @ kron(W^T, I_C)`` (torch), both in float32 as
+    OpenCV, rounded half to even once at the end (as OpenCV's ``saturate_cast``). The output
+    covers the same field of view (output pixel ``j`` spans input ``[j s, (j + 1) s)``, ``s = p / q``)
+    and equals OpenCV's up to float summation order (at most 1 level; ``tests/test_data_io.py``).
+    Integer factors (OpenCV's exact integer fast path), upscales, periods longer than
+    ``AREA_MAX_PERIOD`` and other dtypes go to ``cv2.resize`` itself.
+    """
+    h, w = img.shape[:2]
+    oh, ow = int(out_hw[0]), int(out_hw[1])
+    if (h, w) == (oh, ow):
+        return img
+    c = img.shape[2] if img.ndim == 3 else 1
+    wy = _area_period(h, oh) if oh < h else None
+    wx = _area_period(w, ow) if ow < w else None
+    fast = (img.dtype == np.uint8 and oh <= h and ow <= w and not (h % oh == 0 and w % ow == 0)
+            and (oh == h or (wy is not None and wy.size * w * c <= _AREA_MAX_GEMM))
+            and (ow == w or wx is not None))
+    if not fast:
+        return cv2.resize(img, (ow, oh), interpolation=cv2.INTER_AREA)
+    import torch
+
+    x = img.astype(np.float32)
+    if oh != h:
+        q, p = wy.shape
+        x = np.matmul(wy, x.reshape(h // p, p, w * c))  # [h / p, q, W C]: rows j of each block
+    if ow != w:
+        q, p = wx.shape
+        x = (torch.from_numpy(x.reshape(-1, p * c)) @ _area_kron(w, ow, c)).numpy()
+    out = np.rint(x.reshape((oh, ow, c) if img.ndim == 3 else (oh, ow)))
+    return np.clip(out, 0, 255, out=out).astype(np.uint8)
 
 
 def verify_image(path: str | Path, decode: bool = True) -> tuple[int, int]:

@@ -17,8 +17,10 @@ Provenance and staleness: the metadata ``stamp`` records ``RESIZED_VERSION``, th
 ``(bytes, mtime_ns)`` of the source image (when ``rgb`` is stored) and, per target kind, the
 target file's ``(bytes, mtime_ns)`` and ``config_hash``. On every read the stamp is compared with
 ``os.stat`` of those files and with each kind's manifest hash, and each array read with its
-SHA-256 in the metadata ``sha256`` (a flipped byte); a file that differs in anything (or lacks
-a needed kind, or cannot be read) is never used: the sample is rebuilt from the
+CRC-32 in the metadata ``crc32`` (a flipped byte, a torn write: CRC-32 detects every error
+burst up to 32 bits; it takes less than half the time of the SHA-256 used before on the ~5 MB
+a cached sample reads, which was 7 % of the loader's time; it guards against corruption, not
+tampering); a file that differs in anything (or lacks a needed kind, or cannot be read) is never used: the sample is rebuilt from the
 sources (which raises the usual missing / foreign-target errors) and the file rewritten
 atomically. Bump ``RESIZED_VERSION`` whenever the loader's decode or resize code changes its
 output.
@@ -37,7 +39,7 @@ from geosem.data import targets
 
 log = logging.getLogger(__name__)
 
-RESIZED_VERSION = "2"  # 2: content SHA-256 per array
+RESIZED_VERSION = "3"  # 2: content SHA-256 per array; 3: CRC-32 per array
 MODES = ("off", "targets", "all")  # off: no cache; targets: targets only; all: images and targets
 VIEW_KINDS = {"grd": ("grd_depth", "grd_sem"), "sat": ("sat_height", "sat_sem")}
 KIND_KEYS = {  # target kind -> the sample keys it produces
@@ -91,14 +93,14 @@ def compact(key: str, arr: np.ndarray) -> np.ndarray:
     return arr
 
 
-def array_sha256(arr: np.ndarray) -> str:
-    """SHA-256 of an array's dtype, shape and bytes (the content checksum in a cached file's metadata)."""
-    import hashlib
+def array_crc32(arr: np.ndarray) -> str:
+    """CRC-32 (zlib) of an array's dtype, shape and bytes, as 8 hex digits (the content checksum
+    in a cached file's metadata); reads the array in place, no copy."""
+    import zlib
 
     a = np.ascontiguousarray(arr)
-    h = hashlib.sha256(f"{a.dtype.str}{a.shape}".encode())
-    h.update(a.tobytes())
-    return h.hexdigest()
+    head = zlib.crc32(f"{a.dtype.str}{a.shape}".encode())
+    return f"{zlib.crc32(memoryview(a.reshape(-1)).cast('B'), head):08x}"
 
 
 class ResizedCache:
@@ -159,12 +161,12 @@ class ResizedCache:
                 if stamp.get("hw") != [int(hw[0]), int(hw[1])] or not self._fresh(stamp, image, kinds, rel):
                     return None
                 got = {k: f.get_tensor(k) for k in keys}
-                sums = json.loads((f.metadata() or {}).get("sha256", "{}"))
+                sums = json.loads((f.metadata() or {}).get("crc32", "{}"))
         except Exception:  # missing, truncated or foreign file: rebuild it
             return None
-        bad = [k for k in keys if sums.get(k) != array_sha256(got[k])]
+        bad = [k for k in keys if sums.get(k) != array_crc32(got[k])]
         if bad:  # a flipped byte (or a file written before the checksums): rebuild it
-            log.warning("resized cache %s: content of %s does not match its SHA-256; rebuilding it", path,
+            log.warning("resized cache %s: content of %s does not match its CRC-32; rebuilding it", path,
                         ", ".join(bad))
             return None
         return got
@@ -189,7 +191,7 @@ class ResizedCache:
         path = cache_path(self.cache_dir, view, hw, rel)
         data = {k: np.ascontiguousarray(compact(k, v)) for k, v in arrays.items()}
         meta = {"stamp": json.dumps(stamp, sort_keys=True),
-                "sha256": json.dumps({k: array_sha256(v) for k, v in data.items()}, sort_keys=True)}
+                "crc32": json.dumps({k: array_crc32(v) for k, v in data.items()}, sort_keys=True)}
         try:
             targets._atomic_write(path, lambda tmp: save_file(data, tmp, metadata=meta))
         except OSError as e:
