@@ -23,8 +23,10 @@ when other jobs share the core.
 
 The stage table (0 workers, CPU milliseconds of the loading thread per sample, medians):
 ``decode`` (read + decode + resize both
-images, or read them from the cache), ``targets`` (read + resize the needed targets, or read
-them from the cache), ``augment`` (roll / tile warp and the conversion to float tensors),
+images, or read them from the cache), ``codec`` (part of ``decode`` when it decodes: the two
+``cv2.imdecode`` calls alone, at the JPEG reduction the loader uses; ``1000 / codec`` bounds the
+uncached-image rate on this core whatever the rest costs), ``targets`` (read + resize the needed
+targets, or read them from the cache), ``augment`` (roll / tile warp and the conversion to float tensors),
 ``collate`` (stacking a batch, per sample) and ``build`` (a cache miss: the uncached work plus
 writing the file, once per image).
 """
@@ -109,16 +111,35 @@ def _ms(fn, *args, **kw) -> tuple[float, object]:
     return 1000.0 * (time.thread_time() - t0), out
 
 
+def codec_ms(ds, m) -> float:
+    """CPU ms of the two ``cv2.imdecode`` calls of sample ``m`` alone, with the flags
+    ``geosem.data.io.read_rgb`` uses (the file read and header parse untimed)."""
+    import cv2
+
+    from geosem.data import io
+
+    total = 0.0
+    for rel, hw in ((m.grd_rel, ds.grd_hw), (m.sat_rel, ds.sat_hw)):
+        buf = io.read_bytes(ds.root / rel)
+        fmt, h, w = io.header_size(buf, rel)
+        flag = io.reduce_flag(fmt, (h, w), hw)[0]
+        flag = io.rgb_flag(flag) or flag
+        total += _ms(cv2.imdecode, buf, flag)[0]
+    return total
+
+
 def stage_times(ds, build_dir: Path | None) -> dict[str, float]:
     """Median CPU ms per sample of every stage (module docstring), loading each sample once."""
     from geosem.data import resized
     from geosem.data.sample import collate
 
-    t = {"decode": [], "targets": [], "augment": [], "collate": [], "build": []}
+    t = {"decode": [], "codec": [], "targets": [], "augment": [], "collate": [], "build": []}
     for i in range(len(ds)):
         m = ds.describe(i)
         dt, views = _ms(ds.prepare, m, images=True, targets=False)
         t["decode"].append(dt)
+        if ds.resized is None or not ds.resized.images:
+            t["codec"].append(codec_ms(ds, m))
         dt, tg = _ms(ds.prepare, m, images=False, targets=True)
         t["targets"].append(dt)
         dt, aug = _ms(ds.augment, m, {**views, **tg})
@@ -233,8 +254,9 @@ def main(argv=None) -> int:
             for mode in modes:
                 waits.append((name, mode, *data_wait(dss[mode], nw, batch, step_s, args.wait_steps)))
     if stages:
-        cols = ("decode", "targets", "augment", "collate", "build")
-        print("\nstages, CPU ms per sample (0 workers; in brackets: samples per CPU-s of the stage alone)")
+        cols = ("decode", "targets", "augment", "collate", "build", "codec")
+        print("\nstages, CPU ms per sample (0 workers; in brackets: samples per CPU-s of the stage alone; "
+              "codec: the imdecode calls inside decode, not added to the sum)")
         print(f"{'case':<21}{'resized':>8}" + "".join(f"{c:>17}" for c in cols) + f"{'sum':>9}")
         for name, mode, t in stages:
             cells = "".join(

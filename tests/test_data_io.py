@@ -110,7 +110,8 @@ def test_reduced_jpeg_decode_keeps_geometry_and_matches_full_decode(tmp_path):
 
 
 def test_rgb_decode_flag_and_the_bgr_fallback_agree(tmp_path, monkeypatch):
-    img = cv2.GaussianBlur(np.random.default_rng(2).integers(0, 255, (96, 160, 3)).astype(np.uint8), (0, 0), 2)
+    noise = np.random.default_rng(2).integers(0, 255, (96, 160, 3)).astype(np.uint8)
+    img = cv2.GaussianBlur(noise, (0, 0), 2)
     for ext in (".jpg", ".png"):
         p = tmp_path / f"x{ext}"
         write_image(p, img)

@@ -20,10 +20,10 @@ target file's ``(bytes, mtime_ns)`` and ``config_hash``. On every read the stamp
 CRC-32 in the metadata ``crc32`` (a flipped byte, a torn write: CRC-32 detects every error
 burst up to 32 bits; it takes less than half the time of the SHA-256 used before on the ~5 MB
 a cached sample reads, which was 7 % of the loader's time; it guards against corruption, not
-tampering); a file that differs in anything (or lacks a needed kind, or cannot be read) is never used: the sample is rebuilt from the
-sources (which raises the usual missing / foreign-target errors) and the file rewritten
-atomically. Bump ``RESIZED_VERSION`` whenever the loader's decode or resize code changes its
-output.
+tampering); a file that differs in anything (or lacks a needed kind, or cannot be read) is
+never used: the sample is rebuilt from the sources (which raises the usual missing /
+foreign-target errors) and the file rewritten atomically. Bump ``RESIZED_VERSION`` whenever
+the loader's decode or resize code changes its output.
 """
 
 from __future__ import annotations
