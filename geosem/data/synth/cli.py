@@ -6,7 +6,7 @@ HELP = "generate the synthetic cross-view data set (VIGOR / KITTI layouts, exact
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--preset", default="demo", help="tiny | demo | study | bench (default: demo)")
+    parser.add_argument("--preset", default="demo", help="tiny | demo | study | wide | bench (default: demo)")
     parser.add_argument("--out", required=True, help="output folder (gets VIGOR/, KITTI/, synth_info.json)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--datasets", default="vigor,kitti",

@@ -231,6 +231,20 @@ PRESETS: dict[str, Preset] = {
             128,
             supersample=1,
         ),
+        Preset(  # issue 22: 4x the tiles of `study` (18 x 18 per city) and 2x its panoramas, so a
+            # model cannot learn the training cities' 162 tiles by heart (docs/study.md)
+            "wide",
+            ("SynthA", "SynthB", "SynthC", "SynthD"),
+            (18, 18),
+            2000,
+            (128, 256),
+            128,
+            (6, 4),
+            40,
+            (96, 320),
+            128,
+            supersample=1,
+        ),
         Preset(
             "bench",
             ("SynthA", "SynthD"),
