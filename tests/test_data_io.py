@@ -62,6 +62,96 @@ def test_area_resize_matches_opencv_inter_area(shape, out, fast, monkeypatch):
     assert diff.max() <= 1 and diff.mean() < 0.01  # float summation order only
 
 
+def _area_resize_previous(img, out_hw):
+    """The fast path of ``area_resize`` as first written (issue 23): vertical pass ``[q, p] @
+    [p, W C]`` per block (numpy), horizontal pass ``[rows, p C] @ kron(W^T, I_C)`` (torch),
+    ``np.rint`` + clip. The reference the current one must reproduce pixel for pixel."""
+    (h, w), (oh, ow) = img.shape[:2], out_hw
+    c = img.shape[2] if img.ndim == 3 else 1
+    x = img.astype(np.float32)
+    if oh != h:
+        wy = io._area_period(h, oh)
+        q, p = wy.shape
+        x = np.matmul(wy, x.reshape(h // p, p, w * c))
+    if ow != w:
+        wx = io._area_period(w, ow)
+        q, p = wx.shape
+        kron = torch.from_numpy(np.kron(wx.T, np.eye(c, dtype=np.float32)))
+        x = (torch.from_numpy(x.reshape(-1, p * c)) @ kron).numpy()
+    out = np.rint(x.reshape((oh, ow, c) if img.ndim == 3 else (oh, ow)))
+    return np.clip(out, 0, 255, out=out).astype(np.uint8)
+
+
+def _area_exact(img, out_hw):
+    """The exactly rounded area average in integers: one period's weights are ``k / p`` with
+    integer ``k`` (overlaps in units of ``1 / q`` input pixel), so every output is an integer
+    over ``p_y p_x``, rounded here half to even as OpenCV's ``saturate_cast``."""
+    def ints(n_in, n_out):  # integer weights of one period [q, p], and p
+        g = np.gcd(n_in, n_out)
+        p, q = n_in // g, n_out // g
+        k = np.zeros((q, p), np.int64)
+        for j in range(q):
+            a, b = j * p, (j + 1) * p
+            for i in range(a // q, -(-b // q)):
+                k[j, i] = min(b, (i + 1) * q) - max(a, i * q)
+        return k, p
+    (h, w), (oh, ow) = img.shape[:2], out_hw
+    (ky, py), (kx, px) = ints(h, oh), ints(w, ow)
+    x = img.astype(np.int64).reshape(h // py, py, w // px, px, -1)
+    num = np.einsum("ji,biaxc,kx->bjakc", ky, x, kx, optimize=True).reshape(oh, ow, -1)
+    fl, rem = np.divmod(num, py * px)
+    out = fl + ((2 * rem > py * px) | ((2 * rem == py * px) & (fl % 2 == 1)))
+    return np.clip(out, 0, 255).astype(np.uint8).reshape((oh, ow, *img.shape[2:]))
+
+
+def _test_images(shape):
+    rng = np.random.default_rng(sum(shape))
+    noise = rng.integers(0, 256, shape, dtype=np.uint8)
+    smooth = cv2.GaussianBlur(noise, (0, 0), 3)
+    steps = (noise // 64 * 64 + rng.integers(0, 2, shape) * 32).astype(np.uint8)  # many exact ties
+    return {"noise": noise, "smooth": smooth, "steps": steps, "flat": np.full(shape, 255, np.uint8)}
+
+
+@pytest.mark.parametrize("shape,out", [
+    ((512, 1024, 3), (320, 640)),  # VIGOR panorama after the 1/2 decode: 8 / 5 on both axes
+    ((640, 640, 3), (512, 512)),  # VIGOR tile: 5 / 4
+    ((80, 160, 3), (50, 100)), ((40, 40), (32, 32)),  # the same factors, small, single channel
+    ((80, 64, 3), (50, 64)), ((40, 80, 3), (40, 64)),  # one axis only
+    ((30, 70, 3), (20, 40)),  # 3 / 2 by 7 / 4: p_y p_x odd, no exact ties
+    ((45, 21, 4), (27, 15)),  # 5 / 3 by 7 / 5, 4 channels
+])
+def test_area_resize_is_exact_and_equals_the_previous_implementation(shape, out):
+    """At VIGOR's factors (and wherever p_y p_x is odd, or every weight is dyadic) the float32
+    products round to the exactly rounded area average, so the output is the same as the
+    previous implementation's (and within 1 level of OpenCV's), pixel for pixel, ties
+    included."""
+    for name, img in _test_images(shape).items():
+        got = area_resize(img, out)
+        assert got.shape == (*out, *shape[2:]) and got.dtype == np.uint8, name
+        np.testing.assert_array_equal(got, _area_resize_previous(img, out), err_msg=name)
+        np.testing.assert_array_equal(got, _area_exact(img, out), err_msg=name)
+        ref = _cv_area(img, out).reshape(got.shape)
+        assert np.abs(got.astype(int) - ref).max() <= 1, name
+
+
+def test_area_resize_rounds_half_to_even_and_saturates():
+    """The final ``convertScaleAbs`` is ``np.rint`` (half to even) + clip on every multiple of
+    1/64 in [0, 255] (the 8 / 5 grid, ties included) and its float neighbours."""
+    v = (np.arange(255 * 64 + 1, dtype=np.float32) / 64)[None]
+    v = np.concatenate([v, np.nextafter(v, np.float32(300)), np.nextafter(v, np.float32(-1))])
+    v = np.clip(v, 0, np.float32(255.49))
+    np.testing.assert_array_equal(cv2.convertScaleAbs(v), np.clip(np.rint(v), 0, 255).astype(np.uint8))
+
+
+def test_area_pass_split_over_columns_is_the_same(monkeypatch):
+    x = np.random.default_rng(4).random((64 * 3, 50)).astype(np.float32)
+    wts = io._area_period(64, 40)
+    whole = io._area_pass(x, wts, 3)
+    monkeypatch.setattr(io, "_AREA_MAX_GEMM", 7 * wts.size)  # 7 columns per product
+    np.testing.assert_array_equal(io._area_pass(x, wts, 3), whole)
+    assert whole.shape == (40 * 3, 50)
+
+
 def test_area_resize_field_of_view():
     """Output pixel j spans input [j s, (j + 1) s), s = 8 / 5: a block on period boundaries lands
     exactly on its output pixels, and a one-pixel line at any column c gives every output pixel

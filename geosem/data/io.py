@@ -27,7 +27,8 @@ _REDUCED = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2
 # OpenCV >= 4.11 decodes straight to RGB (libjpeg-turbo / libpng write RGB); older ones need cvtColor
 _COLOR_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)
 # separable area resize (area_resize): the longest period handled by the matrix path, and the
-# largest single BLAS product it issues (OpenBLAS stays single-threaded below 2^18 multiply-adds)
+# largest single BLAS product it issues (OpenBLAS stays single-threaded below 2^18 multiply-adds;
+# a wider vertical pass goes to cv2.resize, the horizontal one is split over columns)
 AREA_MAX_PERIOD = 32
 _AREA_MAX_GEMM = 1 << 18
 
@@ -267,13 +268,23 @@ def _area_period(n_in: int, n_out: int) -> np.ndarray | None:
     return wts.astype(np.float32)
 
 
-@functools.lru_cache(maxsize=64)
-def _area_kron(n_in: int, n_out: int, channels: int):
-    """``kron(W^T, I_channels)`` of :func:`_area_period` as a torch tensor ``[p C, q C]``: the
-    horizontal pass of an interleaved ``[.., W, C]`` row as one matrix product."""
-    import torch
-
-    return torch.from_numpy(np.kron(_area_period(n_in, n_out).T, np.eye(channels, dtype=np.float32)))
+def _area_pass(x: np.ndarray, wts: np.ndarray, group: int = 1) -> np.ndarray:
+    """One axis of :func:`area_resize`: ``float32 [n g, M]`` (``n`` pixels of ``g`` consecutive
+    rows each) -> ``[n q / p g, M]``, every block of ``p`` pixels to its ``q`` output pixels,
+    ``wts [q, p] @ x[block] as [p, g M]`` (a short, wide product, which BLAS runs near memory
+    speed). Split over columns so that no single product exceeds ``_AREA_MAX_GEMM``
+    multiply-adds (OpenBLAS then stays on the calling thread)."""
+    q, p = wts.shape
+    n = x.shape[0] // (p * group)
+    m = group * x.shape[1]
+    blocks = x.reshape(n, p, m)
+    step = max(1, _AREA_MAX_GEMM // wts.size)
+    if m <= step:
+        return np.matmul(wts, blocks).reshape(n * q * group, x.shape[1])
+    out = np.empty((n, q, m), np.float32)
+    for a in range(0, m, step):
+        np.matmul(wts, blocks[:, :, a : a + step], out=out[:, :, a : a + step])
+    return out.reshape(n * q * group, x.shape[1])
 
 
 def area_resize(img: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
@@ -282,11 +293,16 @@ def area_resize(img: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
 
     A downscale by a non-integer ``p / q`` (VIGOR's 1024 -> 640 after the 1/2 JPEG decode: 8 / 5;
     the tile's 640 -> 512: 5 / 4) has the same weights on every block of ``p`` input pixels, so
-    each axis is one matrix product: the vertical pass as ``[q, p] @ [p, W C]`` per block of rows
-    (numpy), the horizontal one as ``[rows, p C] @ kron(W^T, I_C)`` (torch), both in float32 as
-    OpenCV, rounded half to even once at the end (as OpenCV's ``saturate_cast``). The output
-    covers the same field of view (output pixel ``j`` spans input ``[j s, (j + 1) s)``, ``s = p / q``)
-    and equals OpenCV's up to float summation order (at most 1 level; ``tests/test_data_io.py``).
+    each axis is one matrix product ``[q, p] @ [p, M]`` per block (:func:`_area_pass`): first the
+    vertical pass on the ``[H, W C]`` rows, then the horizontal one as a vertical pass of the
+    transposed ``[W C, H]`` plane (``cv2.transpose``: rows ``(x, c)``, so a block of ``p`` columns
+    is ``p C`` consecutive rows), in float32 as OpenCV, rounded half to even and saturated once at
+    the end (``cv2.convertScaleAbs``: OpenCV's ``saturate_cast``, the same as ``np.rint`` + clip)
+    and transposed back. The output covers the same field of view (output pixel ``j`` spans input
+    ``[j s, (j + 1) s)``, ``s = p / q``) and equals OpenCV's up to float summation order (at most
+    1 level; ``tests/test_data_io.py``). At VIGOR's factors it is the exactly rounded area
+    average (8 / 5: every weight and partial sum is a multiple of 1/64, exact in float32; 5 / 4:
+    the exact value is a multiple of 1/25, never within float error of a rounding tie).
     Integer factors (OpenCV's exact integer fast path), upscales, periods longer than
     ``AREA_MAX_PERIOD`` and other dtypes go to ``cv2.resize`` itself.
     """
@@ -302,17 +318,17 @@ def area_resize(img: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
             and (ow == w or wx is not None))
     if not fast:
         return cv2.resize(img, (ow, oh), interpolation=cv2.INTER_AREA)
-    import torch
-
-    x = img.astype(np.float32)
-    if oh != h:
-        q, p = wy.shape
-        x = np.matmul(wy, x.reshape(h // p, p, w * c))  # [h / p, q, W C]: rows j of each block
+    plane = img.reshape(h, w * c)
+    if oh == h:  # horizontal only: transpose the uint8 plane (a quarter of the bytes)
+        x = cv2.transpose(plane).astype(np.float32)  # [W C, H]
+    else:
+        x = _area_pass(plane.astype(np.float32), wy)  # [oh, W C]
+        x = cv2.transpose(x) if ow != w else x
     if ow != w:
-        q, p = wx.shape
-        x = (torch.from_numpy(x.reshape(-1, p * c)) @ _area_kron(w, ow, c)).numpy()
-    out = np.rint(x.reshape((oh, ow, c) if img.ndim == 3 else (oh, ow)))
-    return np.clip(out, 0, 255, out=out).astype(np.uint8)
+        x = _area_pass(x, wx, c)  # [ow C, oh]
+    out = cv2.convertScaleAbs(x)  # round half to even, saturate to uint8
+    out = cv2.transpose(out) if ow != w else out
+    return out.reshape((oh, ow, c) if img.ndim == 3 else (oh, ow))
 
 
 def verify_image(path: str | Path, decode: bool = True) -> tuple[int, int]:
