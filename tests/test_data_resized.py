@@ -161,3 +161,51 @@ def test_config_choices_are_the_cache_modes():
     from geosem.data.config import DataConfig
 
     assert DataConfig.CHOICES["resized_cache"] == resized.MODES
+
+
+def _fletcher_reference(arr: np.ndarray) -> tuple[int, int]:
+    """``sum w_i`` and ``sum (i + 1) w_i`` mod 2^64 over the little-endian 64-bit words, in
+    Python integers (the definition ``array_checksum`` computes with numpy reductions)."""
+    raw = np.ascontiguousarray(arr).tobytes()
+    raw += bytes(-len(raw) % 8)
+    words = [int.from_bytes(raw[i : i + 8], "little") for i in range(0, len(raw), 8)]
+    return sum(words) % 2**64, sum((i + 1) * w for i, w in enumerate(words)) % 2**64
+
+
+def test_array_checksum_is_the_two_fletcher_sums():
+    rng = np.random.default_rng(0)
+    for arr in (rng.integers(0, 256, 4096 * 3 + 37, dtype=np.uint8),  # three full rows and a tail
+                rng.random((3, 40, 52)).astype(np.float16), rng.random((7, 5), dtype=np.float32),
+                np.full(4096, 255, np.uint8), np.zeros(0, np.float32)):
+        s1, s2 = _fletcher_reference(arr)
+        got = resized.array_checksum(arr)
+        assert got[8:] == f"{s1:016x}{s2:016x}", arr.shape
+    a = rng.random((4, 6), dtype=np.float32)  # the same bytes as another dtype or shape
+    sums = {resized.array_checksum(v) for v in (a, a.reshape(6, 4), a.view(np.int32), a.view(np.uint8))}
+    assert len(sums) == 4
+
+
+def test_array_checksum_catches_every_flipped_byte_and_short_burst():
+    """Every bit flip and every other value of every byte (a full 4 KiB row and a tail), every
+    change confined to 8 consecutive bytes, and swapped words and rows change the checksum."""
+    rng = np.random.default_rng(1)
+    base = rng.integers(0, 256, 2 * 4096 + 29, dtype=np.uint8)
+    ref = resized.array_checksum(base)
+    for i in [*range(4096), *range(2 * 4096 - 8, base.size)]:  # a full row, a row boundary, the tail
+        for delta in (1, 2, 4, 8, 16, 32, 64, 128, 255):
+            bad = base.copy()
+            bad[i] ^= delta
+            assert resized.array_checksum(bad) != ref, (i, delta)
+    for _ in range(2000):
+        i, n = int(rng.integers(0, base.size - 8)), int(rng.integers(2, 9))
+        bad = base.copy()
+        bad[i : i + n] = rng.integers(0, 256, n, dtype=np.uint8)
+        if not np.array_equal(bad, base):
+            assert resized.array_checksum(bad) != ref, (i, n)
+    words = base[: 2 * 4096].view("<u8").copy()
+    for j, k in ((0, 1), (10, 11), (3, 515), (0, 1023)):  # adjacent words, the same column of two rows
+        sw = words.copy()
+        sw[[j, k]] = sw[[k, j]]
+        assert resized.array_checksum(np.concatenate([sw.view(np.uint8), base[2 * 4096 :]])) != ref
+    rows = np.concatenate([base[4096 : 2 * 4096], base[:4096], base[2 * 4096 :]])
+    assert resized.array_checksum(rows) != ref

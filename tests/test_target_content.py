@@ -115,7 +115,7 @@ def test_a_bit_flipped_resized_cache_file_is_rebuilt(vroot, caplog):
     path.write_bytes(bytes(data))
     with caplog.at_level(logging.WARNING):
         again = _ds(vroot, resized="all")[0]
-    assert "does not match its CRC-32; rebuilding it" in caplog.text
+    assert "does not match its checksum; rebuilding it" in caplog.text
     for k, v in first.items():
         if torch.is_tensor(v):
             assert torch.equal(v, again[k]), k
