@@ -117,6 +117,7 @@ def _test_images(shape):
     ((640, 640, 3), (512, 512)),  # VIGOR tile: 5 / 4
     ((80, 160, 3), (50, 100)), ((40, 40), (32, 32)),  # the same factors, small, single channel
     ((80, 64, 3), (50, 64)), ((40, 80, 3), (40, 64)),  # one axis only
+    ((100, 80, 3), (100, 64)), ((130, 40), (104, 40)),  # one axis, several strips of rows
     ((30, 70, 3), (20, 40)),  # 3 / 2 by 7 / 4: p_y p_x odd, no exact ties
     ((45, 21, 4), (27, 15)),  # 5 / 3 by 7 / 5, 4 channels
 ])

@@ -31,6 +31,7 @@ _COLOR_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)
 # a wider vertical pass goes to cv2.resize, the horizontal one is split over columns)
 AREA_MAX_PERIOD = 32
 _AREA_MAX_GEMM = 1 << 18
+_AREA_STRIP_ROWS = 64  # input rows per strip of area_resize (~2 MB of float32 at 1024 x 3 columns)
 
 
 class DataError(ValueError):
@@ -318,16 +319,22 @@ def area_resize(img: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
             and (ow == w or wx is not None))
     if not fast:
         return cv2.resize(img, (ow, oh), interpolation=cv2.INTER_AREA)
-    plane = img.reshape(h, w * c)
-    if oh == h:  # horizontal only: transpose the uint8 plane (a quarter of the bytes)
-        x = cv2.transpose(plane).astype(np.float32)  # [W C, H]
-    else:
-        x = _area_pass(plane.astype(np.float32), wy)  # [oh, W C]
-        x = cv2.transpose(x) if ow != w else x
-    if ow != w:
-        x = _area_pass(x, wx, c)  # [ow C, oh]
-    out = cv2.convertScaleAbs(x)  # round half to even, saturate to uint8
-    out = cv2.transpose(out) if ow != w else out
+    qy, py = wy.shape if oh != h else (1, 1)
+    step = max(py, _AREA_STRIP_ROWS // py * py)  # input rows per strip: whole blocks
+    plane, out = img.reshape(h, w * c), np.empty((oh, ow * c), np.uint8)
+    for r0 in range(0, h, step):  # strips, so that a strip's passes stay in the core's cache
+        x = plane[r0 : r0 + step]
+        o0, o1 = r0 // py * qy, (r0 + x.shape[0]) // py * qy
+        if oh != h:
+            x = _area_pass(x.astype(np.float32), wy)  # [strip rows q / p, W C]
+            x = cv2.transpose(x) if ow != w else x
+        else:  # horizontal only: transpose the uint8 rows (a quarter of the bytes)
+            x = cv2.transpose(x).astype(np.float32)
+        if ow != w:  # [W C, n] -> [ow C, n]: a block of p columns is p C consecutive rows
+            x = cv2.transpose(cv2.convertScaleAbs(_area_pass(x, wx, c)))
+        else:
+            x = cv2.convertScaleAbs(x)
+        out[o0:o1] = x  # convertScaleAbs: round half to even and saturate, as saturate_cast
     return out.reshape((oh, ow, c) if img.ndim == 3 else (oh, ow))
 
 

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 from pathlib import Path
 
@@ -133,6 +134,36 @@ def array_checksum(arr: np.ndarray) -> str:
     return f"{head:08x}{s1 & _MASK64:016x}{s2 & _MASK64:016x}"
 
 
+_ST_DTYPES = {"BOOL": np.bool_, "U8": np.uint8, "I8": np.int8, "U16": np.uint16, "I16": np.int16,
+              "F16": np.float16, "U32": np.uint32, "I32": np.int32, "F32": np.float32, "U64": np.uint64,
+              "I64": np.int64, "F64": np.float64}
+
+
+def read_safetensors(path: str | os.PathLike, keys) -> tuple[dict[str, str], dict[str, np.ndarray]]:
+    """``(metadata, {key: array})`` of a safetensors file in one read: the arrays are views of
+    the file's bytes (no copy per tensor; safetensors' own reader maps the file and copies each
+    one). Anything that does not fit the format (header length, offsets, a size that does not
+    match the shape, an unknown dtype, a missing key) raises ``ValueError``."""
+    buf = np.fromfile(path, dtype=np.uint8)
+    if buf.size < 8:
+        raise ValueError(f"{path}: {buf.size} bytes, too short for a safetensors header")
+    n = int.from_bytes(buf[:8].tobytes(), "little")
+    if n > buf.size - 8:
+        raise ValueError(f"{path}: header of {n} bytes in a {buf.size}-byte file")
+    head = json.loads(buf[8 : 8 + n].tobytes())
+    meta, data = head.pop("__metadata__", None) or {}, buf[8 + n :]
+    out = {}
+    for k in keys:
+        spec = head[k]
+        dtype = np.dtype(_ST_DTYPES[spec["dtype"]])
+        (a, b), shape = spec["data_offsets"], [int(v) for v in spec["shape"]]
+        if not 0 <= a <= b <= data.size or b - a != dtype.itemsize * math.prod(shape):
+            raise ValueError(f"{path}: tensor {k!r} at bytes [{a}, {b}) does not hold {shape} {dtype}")
+        arr = data[a:b].view(dtype).reshape(shape)
+        out[k] = arr if (8 + n + a) % dtype.itemsize == 0 else arr.copy()  # keep arrays aligned
+    return meta, out
+
+
 class ResizedCache:
     """Read / write resized views of one dataset (see the module docstring).
 
@@ -182,17 +213,13 @@ class ResizedCache:
         ``image``: the source image path when the image is part of what is checked (mode
         ``all``); ``kinds``: the target kinds that must be present and fresh.
         """
-        from safetensors import safe_open
-
         path = cache_path(self.cache_dir, view, hw, rel)
         try:
-            with safe_open(str(path), framework="np") as f:
-                meta = f.metadata() or {}
-                stamp = json.loads(meta.get("stamp", "{}"))
-                if stamp.get("hw") != [int(hw[0]), int(hw[1])] or not self._fresh(stamp, image, kinds, rel):
-                    return None
-                got = {k: f.get_tensor(k) for k in keys}
-                sums = json.loads(meta.get("checksum", "{}"))
+            meta, got = read_safetensors(path, keys)
+            stamp = json.loads(meta.get("stamp", "{}"))
+            if stamp.get("hw") != [int(hw[0]), int(hw[1])] or not self._fresh(stamp, image, kinds, rel):
+                return None
+            sums = json.loads(meta.get("checksum", "{}"))
         except Exception:  # missing, truncated or foreign file: rebuild it
             return None
         bad = [k for k in keys if sums.get(k) != array_checksum(got[k])]
