@@ -63,6 +63,8 @@ def test_rolled_is_np_roll_in_one_copy(k):
     sem = rng.random((3, 4, 128), dtype=np.float32).astype(np.float16)
     want_img = torch.from_numpy(np.roll(img, -k, axis=1)).permute(2, 0, 1).float()
     assert torch.equal(rolled(img, k, torch.float32, hwc=True), want_img)
+    got = rolled(img, k, torch.uint8, hwc=True)  # the uint8 path: cv2.split, then the roll
+    assert got.dtype == torch.uint8 and got.is_contiguous() and torch.equal(got.float(), want_img)
     want_sem = torch.from_numpy(np.roll(sem, -k, axis=-1).astype(np.float32))
     assert torch.equal(rolled(sem, k, torch.float32), want_sem)
 

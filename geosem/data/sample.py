@@ -66,11 +66,29 @@ GRD_TARGET_DTYPES = {"tgt_grd_depth": torch.float32, "tgt_grd_depth_valid": torc
                      "tgt_grd_sem": torch.float32}
 
 
+def chw(img: np.ndarray) -> torch.Tensor:
+    """``uint8 [H, W, C]`` -> a contiguous ``[C, H, W]`` tensor (``cv2.split``: about 2.5 times
+    faster than torch's copy of the permuted view; a contiguous tile also stacks about 10 times
+    faster in ``collate`` than the permuted view)."""
+    planes = cv2.split(np.ascontiguousarray(img))
+    out = np.empty((len(planes), *img.shape[:2]), img.dtype)
+    for i, plane in enumerate(planes):
+        out[i] = plane
+    return torch.from_numpy(out)
+
+
 def rolled(arr: np.ndarray, k: int, dtype: torch.dtype, hwc: bool = False) -> torch.Tensor:
     """``torch.roll(x, -k, dims=-1).to(dtype)`` of ``x = torch.from_numpy(arr)`` (``hwc``: an
-    ``[H, W, C]`` image, returned ``[C, H, W]``) in a single copy; the same values as
-    ``np.roll(arr, -k, axis=-1)`` (axis 1 of an image) converted to ``dtype``."""
-    src = torch.from_numpy(np.ascontiguousarray(arr))
+    ``[H, W, C]`` image, returned ``[C, H, W]``) in a single copy (a uint8 image: :func:`chw`
+    and the roll of its planes, two contiguous copies, faster than one permuted copy); the
+    same values as ``np.roll(arr, -k, axis=-1)`` (axis 1 of an image) converted to ``dtype``."""
+    if hwc and arr.dtype == np.uint8 and dtype == torch.uint8:
+        src = chw(arr)
+        if int(k) % src.shape[-1] == 0:
+            return src
+        hwc = False
+    else:
+        src = torch.from_numpy(np.ascontiguousarray(arr))
     src = src.permute(2, 0, 1) if hwc else src
     out = torch.empty(src.shape, dtype=dtype)
     w = src.shape[-1]
@@ -250,7 +268,7 @@ class CrossViewDataset(torch.utils.data.Dataset):
         M = self._warp_M(m) if m.sat_warp is not None else None
         if "sat" in views:
             sat = views["sat"] if M is None else warp_tile(views["sat"], M, cv2.INTER_LINEAR)
-            out["sat"] = torch.from_numpy(np.ascontiguousarray(sat)).permute(2, 0, 1)  # uint8 [3, H, W]
+            out["sat"] = chw(sat)  # uint8 [3, H, W]
         for key in ("tgt_sat_height", "tgt_sat_sem"):
             if key in views:
                 arr = views[key].astype(np.float32, copy=False) if M is not None else views[key]
