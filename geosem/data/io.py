@@ -288,6 +288,11 @@ def _area_pass(x: np.ndarray, wts: np.ndarray, group: int = 1) -> np.ndarray:
     return out.reshape(n * q * group, x.shape[1])
 
 
+def _float32(x: np.ndarray) -> np.ndarray:
+    """``x.astype(np.float32)`` of a 2-D uint8 array, by OpenCV (a third less CPU than numpy's)."""
+    return cv2.add(x, 0, dtype=cv2.CV_32F)
+
+
 def area_resize(img: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
     """``cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA)`` of a ``uint8 [H, W]`` or
     ``[H, W, C]`` image, computed faster where the factor is a short-period fraction.
@@ -326,10 +331,10 @@ def area_resize(img: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
         x = plane[r0 : r0 + step]
         o0, o1 = r0 // py * qy, (r0 + x.shape[0]) // py * qy
         if oh != h:
-            x = _area_pass(x.astype(np.float32), wy)  # [strip rows q / p, W C]
+            x = _area_pass(_float32(x), wy)  # [strip rows q / p, W C]
             x = cv2.transpose(x) if ow != w else x
         else:  # horizontal only: transpose the uint8 rows (a quarter of the bytes)
-            x = cv2.transpose(x).astype(np.float32)
+            x = _float32(cv2.transpose(x))
         if ow != w:  # [W C, n] -> [ow C, n]: a block of p columns is p C consecutive rows
             x = cv2.transpose(cv2.convertScaleAbs(_area_pass(x, wx, c)))
         else:
