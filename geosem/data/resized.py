@@ -105,12 +105,16 @@ def array_checksum(arr: np.ndarray) -> str:
     shape, and two sums over its bytes read as little-endian 64-bit words ``w_i`` (zero-padded to
     whole words), ``s1 = sum w_i`` and ``s2 = sum (i + 1) w_i`` mod 2^64 (Fletcher's two sums).
 
-    Any change confined to 8 consecutive bytes changes ``s1``: it changes at most two adjacent
-    words, by ``d`` in the low bytes of one and ``e`` in the high bytes of the other, and
-    ``d + e 2^(8k) = 0 mod 2^64`` forces both to 0. So every flipped byte (or bit) and every error
+    Any change confined to 8 consecutive bytes changes ``s1``: it changes one word, or two
+    adjacent ones, the high ``8 - m`` bytes of the first by ``e 2^(8m)`` (``|e| < 2^(64 - 8m)``)
+    and the low ``m`` bytes of the next by ``d`` (``|d| < 2^(8m)``), and ``e 2^(8m) + d = 0 mod
+    2^64`` forces ``d = 0``, then ``e = 0``. So every flipped byte (or bit) and every error
     burst up to 57 bits is detected (CRC-32: up to 32 bits); ``s2`` also catches moved or swapped
-    words and blocks. Reads the array in place (two numpy reductions at memory speed: about a
-    quarter of ``zlib.crc32``'s CPU), no copy but the last partial 4 KiB row."""
+    words and blocks. Unlike CRC-32 the sums miss some double-bit errors (the same bit of two
+    words flipped in opposite directions, at a distance divisible by ``2^(64 - bit)``: about 1 in
+    5,000 random ones); this guards against corruption, not tampering. Reads the array in place
+    (two numpy reductions at memory speed: about a quarter of ``zlib.crc32``'s CPU), no copy but
+    the last partial 4 KiB row."""
     import zlib
 
     a = np.ascontiguousarray(arr)
