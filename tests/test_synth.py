@@ -260,7 +260,7 @@ def test_cli_rejects_unknown_preset(tmp_path, capsys):
     from geosem.cli import main
 
     assert main(["synth", "--preset", "huge", "--out", str(tmp_path)]) == 2
-    assert "known: tiny, demo, study, bench" in capsys.readouterr().err
+    assert "known: tiny, demo, study, wide, bench" in capsys.readouterr().err
 
 
 def test_regeneration_clears_only_own_folders(tmp_path):
