@@ -145,12 +145,18 @@ def test_area_resize_rounds_half_to_even_and_saturates():
 
 
 def test_area_pass_split_over_columns_is_the_same(monkeypatch):
-    x = np.random.default_rng(4).random((64 * 3, 50)).astype(np.float32)
+    """Bit for bit on what area_resize passes (uint8 levels as float32: every product and partial
+    sum exact, so no summation order matters); within float rounding on arbitrary floats, where
+    the BLAS kernel for a narrow column block may sum in another order (seen on AMD EPYC)."""
+    rng = np.random.default_rng(4)
+    levels = rng.integers(0, 256, (64 * 3, 50)).astype(np.float32)
+    floats = rng.random((64 * 3, 50)).astype(np.float32)
     wts = io._area_period(64, 40)
-    whole = io._area_pass(x, wts, 3)
+    whole = [io._area_pass(x, wts, 3) for x in (levels, floats)]
     monkeypatch.setattr(io, "_AREA_MAX_GEMM", 7 * wts.size)  # 7 columns per product
-    np.testing.assert_array_equal(io._area_pass(x, wts, 3), whole)
-    assert whole.shape == (40 * 3, 50)
+    np.testing.assert_array_equal(io._area_pass(levels, wts, 3), whole[0])
+    np.testing.assert_allclose(io._area_pass(floats, wts, 3), whole[1], rtol=1e-6, atol=1e-7)
+    assert whole[0].shape == (40 * 3, 50)
 
 
 def test_area_resize_field_of_view():
@@ -224,6 +230,31 @@ def test_resize_map_kinds():
     area = resize_map(probs, (4, 8), "area")
     assert area.shape == (3, 4, 8)
     np.testing.assert_allclose(area[:, 0, 0], probs[:, :2, :2].mean(axis=(1, 2)), rtol=1e-5)
+
+
+class _SemItems(torch.utils.data.Dataset):
+    def __len__(self):
+        return 4
+
+    def __getitem__(self, i):
+        sem = torch.arange(24, dtype=torch.float32).reshape(2, 3, 4) / (i + 1)
+        return {"tgt_grd_sem": sem.half() if i % 2 == 0 else sem, "tgt_sat_sem": sem.half(),
+                "grd": torch.full((3, 2, 4), i, dtype=torch.uint8)}
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_collate_writes_float16_soft_classes_into_the_float32_batch(workers):
+    """Items may hold their soft-class maps in float16 (as stored); the batch is float32 (the
+    contract), the values those of the items, in the main process and in a worker (shared memory)."""
+    ds = _SemItems()
+    loader = torch.utils.data.DataLoader(ds, batch_size=4, num_workers=workers, collate_fn=collate)
+    (b,) = list(loader)
+    for key in ("tgt_grd_sem", "tgt_sat_sem"):
+        assert b[key].dtype == torch.float32 and b[key].shape == (4, 2, 3, 4)
+        assert torch.equal(b[key], torch.stack([ds[i][key].float() for i in range(4)]))
+    assert b["grd"].dtype == torch.uint8
+    with pytest.raises(RuntimeError, match="cannot be stacked"):
+        collate([{"tgt_grd_sem": torch.zeros(1, 2).half()}, {"tgt_grd_sem": torch.zeros(1, 3)}])
 
 
 def test_collate_stacks_tensors_and_lists_strings():

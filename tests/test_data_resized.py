@@ -14,7 +14,7 @@ from data_fixtures import data_cfg
 from geosem.data import resized
 from geosem.data import targets as T
 from geosem.data.build import build_dataset
-from geosem.data.sample import rolled
+from geosem.data.sample import collate, rolled
 
 ALL = {"grd_depth", "grd_sem", "sat_height", "sat_sem"}
 SIZES = {"down": ([32, 64], [32, 32]), "up": ([96, 192], [96, 96])}  # tiny: 64x128 panoramas, 64-px tiles
@@ -42,6 +42,12 @@ def _ds(root, mode, split="test", size="down", dataset="vigor", **kw):
 
 
 def _same(a: dict, b: dict) -> None:
+    """The same batch (the contract: an item's soft-class maps may be float16, collate makes them
+    float32) and the same item values."""
+    for k, v in a.items():
+        if torch.is_tensor(v):
+            assert torch.equal(v.float(), b[k].float()), k
+    a, b = collate([a]), collate([b])
     assert a.keys() == b.keys()
     for k, v in a.items():
         if torch.is_tensor(v):

@@ -367,8 +367,9 @@ def resize_map(arr: np.ndarray, out_hw: tuple[int, int], kind: str) -> np.ndarra
 
     ``kind``: ``nearest`` (masks and depth: no invented values across edges, pixel-centre
     consistent ``INTER_NEAREST_EXACT``), ``area`` (continuous values and soft classes; returns
-    float32). A ``[C, H, W]`` map that shrinks is area-averaged by torch in its own layout and
-    dtype (float16 included): no channel-last copy, no full-size float32 copy.
+    float32, except below). A ``[C, H, W]`` map that shrinks (or keeps its size) is area-averaged
+    by torch in its own layout and dtype and returned in that dtype (a float16 soft-class map
+    stays float16; ``collate`` makes the batch float32): no channel-last copy, no float32 copy.
     """
     interp = {"nearest": cv2.INTER_NEAREST_EXACT, "area": cv2.INTER_AREA}[kind]
     if kind == "area":
@@ -392,7 +393,7 @@ def _area_chw(arr: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
     t = torch.from_numpy(np.ascontiguousarray(arr))[None]
     if tuple(arr.shape[1:]) != tuple(out_hw):
         t = torch.nn.functional.adaptive_avg_pool2d(t, out_hw)
-    return t[0].float().numpy()
+    return t[0].numpy()
 
 
 def before_fork(num_workers: int) -> None:

@@ -8,6 +8,7 @@ the images, applies the roll / tile warp, attaches the pseudo-targets and handle
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -63,7 +64,13 @@ class SampleMeta:
 
 
 GRD_TARGET_DTYPES = {"tgt_grd_depth": torch.float32, "tgt_grd_depth_valid": torch.bool,
-                     "tgt_grd_sem": torch.float32}
+                     "tgt_grd_sem": None}  # None: the dtype it was read in (BATCH_DTYPES)
+
+# Keys whose item dtype may differ from the batch's: a soft-class map stays in the dtype it was
+# read or averaged in (float16 for the stored float16 maps and the resized cache's exact float16
+# form) and :func:`collate` writes it into the float32 batch in the same pass as the stacking:
+# one conversion instead of a float32 copy per item and a second one per batch (docs/contracts.md).
+BATCH_DTYPES = {"tgt_grd_sem": torch.float32, "tgt_sat_sem": torch.float32}
 
 
 def chw(img: np.ndarray) -> torch.Tensor:
@@ -264,7 +271,8 @@ class CrossViewDataset(torch.utils.data.Dataset):
             out["grd"] = rolled(views["grd"], k, torch.uint8, hwc=True)
         for key, dtype in GRD_TARGET_DTYPES.items():
             if key in views:
-                out[key] = rolled(views[key], k, dtype)
+                v = views[key]
+                out[key] = rolled(v, k, dtype or torch.from_numpy(v[:0]).dtype)
         M = self._warp_M(m) if m.sat_warp is not None else None
         if "sat" in views:
             sat = views["sat"] if M is None else warp_tile(views["sat"], M, cv2.INTER_LINEAR)
@@ -274,7 +282,8 @@ class CrossViewDataset(torch.utils.data.Dataset):
                 arr = views[key].astype(np.float32, copy=False) if M is not None else views[key]
                 if M is not None:
                     arr = np.ascontiguousarray(warp_tile(arr, M, cv2.INTER_LINEAR, channels_first=True))
-                out[key] = torch.from_numpy(arr).float()
+                t = torch.from_numpy(arr)
+                out[key] = t if key in BATCH_DTYPES else t.float()
         return out
 
     def to_sample(self, m: SampleMeta, views: dict) -> dict:
@@ -344,24 +353,40 @@ class CrossViewDataset(torch.utils.data.Dataset):
         raise ValueError(f"unknown target kind {kind!r}; known: {', '.join(TARGET_KINDS)}")
 
 
-def _stack(vals: list[torch.Tensor]) -> torch.Tensor:
-    """``torch.stack``; in a DataLoader worker straight into shared memory (as torch's
-    ``default_collate`` does), which saves the copy of the batch into shared memory on its way
-    to the main process."""
+def _stack(vals: list[torch.Tensor], dtype: torch.dtype | None = None) -> torch.Tensor:
+    """``torch.stack(vals).to(dtype)`` in one pass; in a DataLoader worker straight into shared
+    memory (as torch's ``default_collate`` does), which saves the copy of the batch into shared
+    memory on its way to the main process."""
+    first = vals[0]
+    if dtype is None or all(v.dtype == dtype for v in vals):
+        if torch.utils.data.get_worker_info() is not None:
+            return torch.utils.data.default_collate(vals)
+        return torch.stack(vals)
+    if any(v.shape != first.shape for v in vals):
+        shapes = sorted({tuple(v.shape) for v in vals})
+        raise RuntimeError(f"collate: items of shapes {shapes} cannot be stacked")
+    shape = (len(vals), *first.shape)
     if torch.utils.data.get_worker_info() is not None:
-        return torch.utils.data.default_collate(vals)
-    return torch.stack(vals)
+        numel = math.prod(shape)
+        storage = torch.empty(0, dtype=dtype)._typed_storage()._new_shared(numel, device=first.device)
+        out = torch.empty(0, dtype=dtype).set_(storage).view(shape)
+    else:
+        out = torch.empty(shape, dtype=dtype)
+    for i, v in enumerate(vals):
+        out[i].copy_(v)
+    return out
 
 
 def collate(samples: list[dict]) -> dict:
-    """Stack tensors along a new leading ``B``; strings (and other objects) become lists."""
+    """Stack tensors along a new leading ``B`` (in the :data:`BATCH_DTYPES` dtype where one is
+    given); strings (and other objects) become lists."""
     if not samples:
         raise ValueError("collate: empty batch")
     out = {}
     for key in samples[0]:
         vals = [s[key] for s in samples]
         if torch.is_tensor(vals[0]):
-            out[key] = _stack(vals)
+            out[key] = _stack(vals, BATCH_DTYPES.get(key))
         elif isinstance(vals[0], (int, float)) and not isinstance(vals[0], bool):
             out[key] = torch.tensor(vals)
         else:
