@@ -19,7 +19,9 @@ table gives medians, so a machine loaded by other jobs slows every mode alike. O
 loads every sample ``--passes`` times after an untimed warm-up pass (which builds the cache).
 torch and OpenCV use one thread; with 0 workers the loader runs on one core and
 ``samples/CPU-s`` (samples per second of this process's CPU time) is the per-core rate even
-when other jobs share the core.
+when other jobs share the core; ``sys ms`` and ``faults`` (0 workers) are the system CPU time and
+the minor page faults of that process per sample (the malloc settings of
+``geosem.data.io.tune_malloc``; ``GEOSEM_MALLOC_TUNING=0`` to compare).
 
 The stage table (0 workers, CPU milliseconds of the loading thread per sample, medians):
 ``decode`` (read + decode + resize both
@@ -65,20 +67,28 @@ def _synth(cache: Path, preset: str) -> Path:
     return out
 
 
-def throughput(ds, workers: int, passes: int, batch: int, warm: bool = True) -> tuple[float, float]:
-    """``(samples per wall second, samples per CPU second of this process)`` over ``passes``
-    timed passes (after one warm-up pass unless ``warm`` is False)."""
+def throughput(ds, workers: int, passes: int, batch: int, warm: bool = True) -> tuple[float, ...]:
+    """``(samples per wall second, samples per CPU second of this process, system CPU ms per
+    sample, minor page faults per sample)`` over ``passes`` timed passes (after one warm-up pass
+    unless ``warm`` is False). The last two are this process's (0 workers: the loading thread's)."""
+    import resource
+
     from geosem.data.build import make_loader
 
     loader = make_loader(ds, batch_size=batch, shuffle=False, num_workers=workers)
     if warm:
         for _ in loader:  # warm-up: worker start, page cache, resized cache
             pass
+    r0 = resource.getrusage(resource.RUSAGE_SELF)
     t0, c0, n = time.perf_counter(), time.process_time(), 0
     for _ in range(passes):
         for b in loader:
             n += len(b["sample_id"])
-    return n / (time.perf_counter() - t0), n / max(time.process_time() - c0, 1e-9)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    r1 = resource.getrusage(resource.RUSAGE_SELF)
+    n = max(n, 1)
+    return (n / wall, n / max(cpu, 1e-9), 1000 * (r1.ru_stime - r0.ru_stime) / n,
+            (r1.ru_minflt - r0.ru_minflt) / n)
 
 
 def data_wait(ds, workers: int, batch: int, step_s: float, steps: int) -> tuple[float, float]:
@@ -226,7 +236,7 @@ def main(argv=None) -> int:
     print(f"cpus: {os.cpu_count()}  torch/OpenCV threads: 1  split: {args.split}  repeats: {args.repeats} "
           f"(medians)  load average: {' '.join(f'{v:.1f}' for v in os.getloadavg())}")
     head = f"{'case':<21}{'resized':>8}{'samples':>8}{'workers':>8}{'samples/s':>11}{'per worker':>11}"
-    print(head + f"{'ms/sample':>10}{'samples/CPU-s':>14}")
+    print(head + f"{'ms/sample':>10}{'samples/CPU-s':>14}{'sys ms':>8}{'faults':>8}")
     stages, waits = [], []
     for name, kw, need in (c for c in known if c[0] in wanted):
         dss = _datasets(name, kw, need, modes, args.split, resized_root)
@@ -239,6 +249,11 @@ def main(argv=None) -> int:
             for mode in modes:
                 sps = statistics.median(v[0] for v in runs[mode])
                 cps = f"{statistics.median(v[1] for v in runs[mode]):>14.1f}" if w == 0 else f"{'-':>14}"
+                if w == 0:  # the loading thread's system time and page faults per sample
+                    cps += f"{statistics.median(v[2] for v in runs[mode]):>8.2f}"
+                    cps += f"{statistics.median(v[3] for v in runs[mode]):>8.0f}"
+                else:
+                    cps += f"{'-':>8}{'-':>8}"
                 row = f"{name:<21}{mode:>8}{len(dss[mode]):>8}{w:>8}{sps:>11.1f}{sps / max(w, 1):>11.1f}"
                 print(row + f"{1000 / sps:>10.1f}" + cps, flush=True)
         if not args.no_stages:

@@ -263,3 +263,21 @@ def test_collate_stacks_tensors_and_lists_strings():
     b = collate(s)
     assert b["grd"].shape == (3, 3, 2, 4) and b["sample_id"] == ["a/0", "a/1", "a/2"]
     assert torch.equal(b["gt_yaw_deg"], torch.tensor([0.0, 1.0, 2.0]))
+
+
+def test_tune_malloc_applies_once_and_can_be_turned_off(monkeypatch):
+    """glibc: the loader's malloc settings are in force (mallopt accepted both) and a second call
+    does nothing; GEOSEM_MALLOC_TUNING=0 leaves the C library alone; a worker applies them."""
+    import ctypes
+
+    monkeypatch.setattr(io, "_malloc_tuned", None)
+    monkeypatch.setenv("GEOSEM_MALLOC_TUNING", "0")
+    assert io.tune_malloc() is False and io._malloc_tuned is False
+    monkeypatch.setattr(io, "_malloc_tuned", None)
+    monkeypatch.delenv("GEOSEM_MALLOC_TUNING")
+    glibc = hasattr(ctypes.CDLL(None), "gnu_get_libc_version")
+    assert io.tune_malloc() is glibc and io.tune_malloc() is glibc
+    calls = []
+    monkeypatch.setattr(io, "tune_malloc", lambda: calls.append(1))
+    io.worker_init(0)
+    assert calls == [1]

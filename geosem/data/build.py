@@ -75,12 +75,14 @@ def build_dataset(data_cfg, split: str, model_cfg=None, need_targets=None):
 
 def make_loader(dataset, batch_size: int, shuffle: bool, num_workers: int = 0, drop_last: bool = False,
                 sampler=None, **kwargs):
-    """A DataLoader with the project collate and one OpenCV/torch thread per worker."""
+    """A DataLoader with the project collate, one OpenCV/torch thread per worker and the loading
+    processes' malloc settings (:func:`geosem.data.io.tune_malloc`)."""
     import torch
 
-    from geosem.data.io import before_fork, worker_init
+    from geosem.data.io import before_fork, tune_malloc, worker_init
 
     before_fork(num_workers)
+    tune_malloc()  # 0 workers: this process loads (a worker calls it in worker_init)
     return torch.utils.data.DataLoader(
         dataset, batch_size=batch_size, shuffle=shuffle and sampler is None, sampler=sampler,
         num_workers=num_workers, collate_fn=collate, worker_init_fn=worker_init if num_workers else None,

@@ -409,10 +409,52 @@ def before_fork(num_workers: int) -> None:
         cv2.setNumThreads(1)
 
 
+# glibc malloc settings of the loading processes (tune_malloc; docs/performance.md)
+MALLOC_MMAP_THRESHOLD = 32 << 20  # glibc's largest M_MMAP_THRESHOLD on 64-bit systems
+MALLOC_TRIM_THRESHOLD = 256 << 20
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameter numbers (malloc.h)
+_malloc_tuned: bool | None = None
+
+
+def tune_malloc() -> bool:
+    """Keep the loader's per-sample buffers in the heap (glibc only; idempotent; returns whether
+    the settings are in force).
+
+    A sample allocates and frees a dozen 0.2-3 MB arrays (decoded images, area-resize planes,
+    target maps, the batch). With glibc's defaults, an allocation above the (dynamic) mmap
+    threshold is a fresh ``mmap`` whose pages fault in again, and freed memory at the top of the
+    heap is trimmed and faulted back. ``M_MMAP_THRESHOLD`` = 32 MB (glibc's maximum) and
+    ``M_TRIM_THRESHOLD`` = 256 MB keep those buffers in the heap and reuse them, at the cost of up
+    to ``MALLOC_TRIM_THRESHOLD`` of freed memory kept by each loading process. Measured
+    (``bench_loader.py``'s ``sys ms``, ``vigor+targets`` at ``resized_cache=targets``): 1.12 ->
+    0.67 ms of system time per sample, against ~20 ms of user time (docs/performance.md).
+    ``GEOSEM_MALLOC_TUNING=0`` leaves the C library as it is (also what happens off glibc)."""
+    global _malloc_tuned
+    if _malloc_tuned is not None:
+        return _malloc_tuned
+    _malloc_tuned = False
+    if os.environ.get("GEOSEM_MALLOC_TUNING", "1").strip().lower() in ("0", "false", "no", "off"):
+        return False
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None)
+        if not hasattr(libc, "gnu_get_libc_version") or not hasattr(libc, "mallopt"):
+            return False
+        ok = libc.mallopt(_M_MMAP_THRESHOLD, MALLOC_MMAP_THRESHOLD) == 1
+        ok = libc.mallopt(_M_TRIM_THRESHOLD, MALLOC_TRIM_THRESHOLD) == 1 and ok
+    except (OSError, AttributeError):
+        return False
+    _malloc_tuned = ok
+    return ok
+
+
 def worker_init(worker_id: int = 0) -> None:
     """DataLoader ``worker_init_fn``: one OpenCV and one torch thread per worker (parallelism
-    comes from the workers; nested thread pools only oversubscribe the cores)."""
+    comes from the workers; nested thread pools only oversubscribe the cores) and the loader's
+    malloc settings (:func:`tune_malloc`)."""
     import torch
 
     cv2.setNumThreads(1)
     torch.set_num_threads(1)
+    tune_malloc()
