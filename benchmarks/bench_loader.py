@@ -165,9 +165,18 @@ def stage_times(ds, build_dir: Path | None) -> dict[str, float]:
     return {k: statistics.median(v) for k, v in t.items() if v}
 
 
-def cases(args, cache: Path) -> list[tuple[str, object, set]]:
-    demo_root = Path(args.demo_root) if args.demo_root else _synth(cache, "tiny" if args.quick else "demo")
-    bench = None if (args.vigor_root and args.kitti_root) else _synth(cache, "bench")
+CASES = ("demo", "vigor", "vigor+targets", "vigor-paper+targets", "kitti")
+
+
+def cases(args, cache: Path, wanted: set | None = None) -> list[tuple[str, object, set]]:
+    """The cases' data sets; only the synthetic sets the ``wanted`` cases read are generated."""
+    wanted = set(CASES) if wanted is None else set(wanted)
+    demo_root = bench = Path("-")
+    if "demo" in wanted:
+        preset = "tiny" if args.quick else "demo"
+        demo_root = Path(args.demo_root) if args.demo_root else _synth(cache, preset)
+    if wanted - {"demo"} and not (args.vigor_root and args.kitti_root):
+        bench = _synth(cache, "bench")
     vigor_root = Path(args.vigor_root) if args.vigor_root else bench / "VIGOR"
     kitti_root = Path(args.kitti_root) if args.kitti_root else bench / "KITTI"
     demo_hw = [64, 128] if args.quick else [128, 256]
@@ -202,7 +211,7 @@ def main(argv=None) -> int:
     p.add_argument("--vigor-root", default="", help="a real VIGOR root instead of the synthetic bench set")
     p.add_argument("--kitti-root", default="", help="a real KITTI root instead of the synthetic bench set")
     p.add_argument("--split", default="test")
-    p.add_argument("--cases", default="demo,vigor,vigor+targets,vigor-paper+targets,kitti",
+    p.add_argument("--cases", default=",".join(CASES),
                    help="comma-separated cases (module docstring)")
     p.add_argument("--resized", default="off,all",
                    help="comma-separated data.resized_cache modes: off,targets,all")
@@ -229,10 +238,10 @@ def main(argv=None) -> int:
     modes = [m.strip() for m in args.resized.split(",") if m.strip()]
     workers = [int(v) for v in args.workers.split(",")]
     wanted = [c.strip() for c in args.cases.split(",") if c.strip()]
-    known = cases(args, cache)
-    unknown = set(wanted) - {c[0] for c in known}
+    unknown = set(wanted) - set(CASES)
     if unknown:
-        p.error(f"unknown cases {sorted(unknown)}; known: {', '.join(c[0] for c in known)}")
+        p.error(f"unknown cases {sorted(unknown)}; known: {', '.join(CASES)}")
+    known = cases(args, cache, set(wanted))
     print(f"cpus: {os.cpu_count()}  torch/OpenCV threads: 1  split: {args.split}  repeats: {args.repeats} "
           f"(medians)  load average: {' '.join(f'{v:.1f}' for v in os.getloadavg())}")
     head = f"{'case':<21}{'resized':>8}{'samples':>8}{'workers':>8}{'samples/s':>11}{'per worker':>11}"
