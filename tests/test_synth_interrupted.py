@@ -7,6 +7,7 @@ wrote in place: killed 1.3 s in, a rerun trained on 33 of 66 label lines and exi
 from __future__ import annotations
 
 import hashlib
+import os
 import shutil
 import signal
 import subprocess
@@ -89,6 +90,24 @@ def test_a_generation_killed_at_any_moment_is_regenerated_whole(tmp_path, refere
     assert not generate("tiny", out, seed=0, progress=False)["skipped"]
     assert (out / INFO).is_file() and _tree(out / "VIGOR") == reference["VIGOR"]
     assert not list(out.glob(".synth.tmp-*"))  # the killed run's temporary folder is gone
+
+
+def test_leftovers_of_dead_local_writers_go_and_other_hosts_stay(tmp_path):
+    """A temporary folder of a killed generation of this host is removed; one of another host (on
+    a shared file system it may still be writing) and one of a living process are kept."""
+    import socket
+
+    from geosem.data.synth.generate import _remove_leftovers
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    host = socket.gethostname()
+    names = {"dead": f".synth.tmp-{host}-{dead.pid}", "alive": f".synth.tmp-{host}-{os.getpid()}",
+             "other": ".synth.tmp-another-node-12345"}
+    for n in names.values():
+        (tmp_path / n).mkdir()
+    _remove_leftovers(tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([names["alive"], names["other"]])
 
 
 def test_a_failure_between_the_renames_leaves_no_partial_folder(tmp_path, reference, monkeypatch):

@@ -131,7 +131,7 @@ def replace_dir(tmp: Path, final: Path, tag: str) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
-def _gone(tag: str, host: str) -> bool:
+def writer_gone(tag: str, host: str) -> bool:
     """Whether the writer named by ``tag`` (``<host>-<pid>``) was a process of this host that no
     longer exists. A writer of another host, or one whose pid cannot be probed, is not gone."""
     name, _, pid = tag.rpartition("-")
@@ -157,7 +157,7 @@ def remove_dead_writers(final: Path, host: str) -> None:
     for kind in ("old", "tmp"):  # "old" first: it may have to become final again
         prefix = f".{final.name}.{kind}-"
         for p in sorted(final.parent.glob(f"{glob.escape(prefix)}*")):
-            if not _gone(p.name[len(prefix):], host):
+            if not writer_gone(p.name[len(prefix):], host):
                 continue
             if kind == "old" and not final.exists():
                 os.replace(p, final)  # the complete old folder of a kill between the renames

@@ -43,22 +43,16 @@ def _fresh_root(root: Path) -> None:
 
 
 def _remove_leftovers(out: Path) -> None:
-    """Temporary folders of generations into ``out`` whose process is gone (killed)."""
-    import os
+    """Temporary folders of generations into ``out`` whose process is gone (killed on this host;
+    :func:`geosem.train.serialize.writer_gone`). Another host's folder is left alone: on a
+    shared file system its generation may still be running."""
     import socket
 
+    from geosem.train.serialize import writer_gone
+
+    host = socket.gethostname()
     for p in out.glob(".synth.tmp-*"):
-        host, _, pid = p.name[len(".synth.tmp-"):].rpartition("-")
-        alive = False
-        if host == socket.gethostname() and pid.isdigit():
-            try:
-                os.kill(int(pid), 0)
-                alive = True
-            except ProcessLookupError:
-                pass
-            except PermissionError:
-                alive = True
-        if not alive:
+        if writer_gone(p.name[len(".synth.tmp-"):], host):
             shutil.rmtree(p, ignore_errors=True)
 
 
