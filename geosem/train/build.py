@@ -379,10 +379,14 @@ def worker_init(worker_id: int) -> None:
 
 def _worker_init(workers: int):
     """``worker_init_fn`` for ``workers`` DataLoader workers (None without workers); makes the
-    parent fork-safe for OpenCV first (:func:`geosem.data.io.before_fork`)."""
+    parent fork-safe for OpenCV first (:func:`geosem.data.io.before_fork`). Without workers this
+    process loads the data and takes the loaders' malloc settings itself (a worker takes them in
+    :func:`geosem.data.io.worker_init`; :func:`geosem.data.io.tune_malloc`)."""
+    from geosem.data.io import before_fork, tune_malloc
+
     if not workers:
+        tune_malloc()
         return None
-    from geosem.data.io import before_fork
 
     before_fork(workers)
     return worker_init
