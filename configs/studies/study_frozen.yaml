@@ -1,7 +1,7 @@
 # The ablation in the frozen-encoder regime (issue 22; docs/study.md, "The frozen-encoder regime"):
 # the paper's four variants (FG^2-dagger, Sem-FG^2, Geo-FG^2, GS-FG^2 as the paper formulates
-# it), GS-FG^2 with the non-paper radial_normalised height weights, and FG^2-dagger / GS-FG^2 on
-# teacher-like targets; 3 seeds each, seed-major (a study stopped part-way holds every variant's
+# it), GS-FG^2 with the non-paper radial_normalised height weights, and GS-FG^2 on teacher-like
+# targets; 3 seeds each, seed-major (a study stopped part-way holds every variant's
 # first seed before any second one). Differences against FG^2-dagger (paired bootstrap over the
 # same test samples, seeds pooled).
 #   geosem study --config study_frozen --out runs/study_frozen      (docs/study.md)
@@ -11,8 +11,7 @@ name: frozen
 out_dir: runs/study_frozen
 seeds: [0, 1, 2]
 reference: fg2_dagger
-contrasts: [gs_fg2 - geo_fg2, geo_fg2 - sem_fg2, gs_fg2_norm - gs_fg2, gs_fg2_tl - gs_fg2,
-            fg2_dagger_tl - fg2_dagger, gs_fg2_tl - fg2_dagger_tl]
+contrasts: [gs_fg2 - geo_fg2, geo_fg2 - sem_fg2, gs_fg2_norm - gs_fg2, gs_fg2_tl - gs_fg2]
 preset: study
 max_steps: 0  # the configs' own length (synth_frozen_base.yaml: 1,000 steps)
 variants:
@@ -22,8 +21,10 @@ variants:
   - {name: sem_fg2, label: Sem-FG2, config: synth_frozen_sem_fg2}
   - {name: gs_fg2_norm, label: GS-FG2 radial_normalised (non-paper), config: synth_frozen_gs_fg2,
      overrides: [model.height_mode=radial_normalised]}
-  - {name: fg2_dagger_tl, label: FG2-dagger teacher-like, config: synth_frozen_fg2_dagger,
-     overrides: [data.synthetic_targets=teacher_like]}
+  # No FG2-dagger teacher-like variant: FG2-dagger reads no target (no geometric or semantic
+  # loss, a frozen self-supervised encoder), so on teacher-like targets it is the same run,
+  # step for step (measured 2026-12-25: identical losses, grad norms and validation to step 600;
+  # docs/study.md). GS-FG2 teacher-like is compared with FG2-dagger itself (the reference).
   - {name: gs_fg2_tl, label: GS-FG2 teacher-like, config: synth_frozen_gs_fg2,
      overrides: [data.synthetic_targets=teacher_like]}
 eval:
