@@ -82,7 +82,8 @@ def make_loader(dataset, batch_size: int, shuffle: bool, num_workers: int = 0, d
     from geosem.data.io import before_fork, tune_malloc, worker_init
 
     before_fork(num_workers)
-    tune_malloc()  # 0 workers: this process loads (a worker calls it in worker_init)
+    if not num_workers:  # this process loads; a worker takes the settings in worker_init
+        tune_malloc()
     return torch.utils.data.DataLoader(
         dataset, batch_size=batch_size, shuffle=shuffle and sampler is None, sampler=sampler,
         num_workers=num_workers, collate_fn=collate, worker_init_fn=worker_init if num_workers else None,
